@@ -68,6 +68,8 @@ setup(
             "activevla = activevla_ros.cli:main",
             # `ros2 run activevla_ros <node>` under ROS; `activevla-<node>` without it.
             *[f"{prefix}{node} = activevla_ros.nodes.{node}:main" for node in NODES for prefix in ("", "activevla-")],
+            "calibration_publisher = activevla_ros.calibration:main",
+            "activevla-calibration_publisher = activevla_ros.calibration:main",
             "sim_bridge = sim_bridge.node:main",
             "activevla-sim_bridge = sim_bridge.node:main",
         ],

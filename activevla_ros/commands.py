@@ -6,6 +6,8 @@
   std_msgs/String "data: '...'"`` does, published reliable + transient local (depth 1) so that a
   localizer that starts later still gets it; stays up until Ctrl-C (``--once``: until delivered).
 - ``activevla bag record|play|info``: rosbag2 (MCAP) bags, interchangeable with ``ros2 bag``.
+- ``activevla calibration FILE [--check]``: the cameras' extrinsics from a YAML on /tf_static
+  (see activevla_ros.calibration).
 """
 
 from __future__ import annotations
@@ -108,8 +110,18 @@ def _bag(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibration(args: argparse.Namespace) -> int:
+    from activevla_ros.calibration import describe, load_calibration, main
+
+    cams = load_calibration(args.file)  # validate before starting a node: a clear message, nothing published
+    print(describe(cams))
+    if args.check:
+        return 0
+    return main(["calibration_publisher", "--ros-args", "-p", f"file:={args.file}"])
+
+
 def register(subparsers) -> None:
-    """Add ``launch``, ``say`` and ``bag`` to the ``activevla`` command."""
+    """Add ``launch``, ``say``, ``bag`` and ``calibration`` to the ``activevla`` command."""
     from activevla_ros.graph_launcher import CONTROLLERS, LAUNCHES
 
     p = subparsers.add_parser("launch", help="start the node graph as processes (no ROS needed)")
@@ -150,6 +162,11 @@ def register(subparsers) -> None:
     r = sub.add_parser("info", help="what ros2 bag info prints")
     r.add_argument("bag")
     r.set_defaults(func=_bag)
+
+    p = subparsers.add_parser("calibration", help="publish camera extrinsics from a YAML file on /tf_static")
+    p.add_argument("file", help="calibration YAML (world_T_<cam>_color_optical_frame per camera)")
+    p.add_argument("--check", action="store_true", help="validate and print the transforms, publish nothing")
+    p.set_defaults(func=_calibration)
 
 
 def main(argv: list[str] | None = None) -> int:
