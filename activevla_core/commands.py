@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from .validate import size_arg
+from .validate import positive_int, size_arg
 
 SIMULATORS = {"pybullet": "sim_bridge.evaluation"}
 
@@ -79,6 +79,10 @@ def _eval(args: argparse.Namespace) -> int:
         variants = make_variants(parse_list("--views", args.views or stored.views),
                                  parse_list("--zoom", args.zoom or str(stored.zoom), float),
                                  parse_list("--num-views", args.num_views or str(stored.num_views), int))
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(positive_int("--threads", args.threads))
     backend = importlib.import_module(SIMULATORS[args.sim])
     results = backend.evaluate_checkpoint(args.checkpoint, parse_list("--tasks", args.tasks), robot=args.robot,
                                           episodes=args.episodes, seeds=args.seeds, variants=variants,
@@ -135,5 +139,8 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="eval_out", help="folder for results.json, results.md and charts")
     p.add_argument("--sim", default="pybullet", help=f"simulator backend ({', '.join(SIMULATORS)})")
     p.add_argument("--device", default="cpu")
+    # One policy step is small: on a shared 2-core CPU one thread measured 0.1-0.17 s per step
+    # against 1-2 s with torch's default (idle OpenMP threads spin for busy cores).
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_eval)
