@@ -56,7 +56,8 @@ def _train(args: argparse.Namespace) -> int:
     aug = AugmentConfig() if not args.no_augment else AugmentConfig(translation=(0, 0, 0), yaw_deg=0)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                          workers=args.workers, val_every=args.val_every, save_every=args.save_every,
-                         val_fraction=args.val_fraction, augment=aug, device=args.device, threads=args.threads)
+                         val_fraction=args.val_fraction, augment=aug, device=args.device, threads=args.threads,
+                         ablation_mix=args.ablation_mix)
     cache = EpisodeCache(None if args.no_cache else (args.cache or default_cache_dir()))
     result = train(args.data, args.out, config, model, policy, cache=cache, progress=not args.no_progress)
     val = result.metrics.get("validation") or {}
@@ -118,6 +119,9 @@ def register(subparsers) -> None:
     p.add_argument("--save-every", type=int, default=200)
     p.add_argument("--val-fraction", type=float, default=0.1, help="episodes held out per task")
     p.add_argument("--no-augment", action="store_true", help="no SE(3) augmentation")
+    p.add_argument("--ablation-mix", type=float, default=0.0,
+                   help="fraction of batches whose fine stage uses an eval ablation (fixed views, K 1..4, "
+                        "zoom 1..8), so one checkpoint can be evaluated under every switch (default 0)")
     p.add_argument("--cache", default=None, metavar="DIR", help="episode cache (default ~/.cache/activevla)")
     p.add_argument("--no-cache", action="store_true")
     p.add_argument("--device", default="cpu")

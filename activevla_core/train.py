@@ -48,6 +48,24 @@ OPTIMIZER_FILE = "optimizer.safetensors"
 STATE_FORMAT = 1
 
 
+# The ablations `activevla eval` sweeps (paper Table 4 and Fig. 6), as "views:K:zoom".
+ABLATION_VARIANTS = ("fixed:3:1", "fixed:3:4", "active:3:1", "active:1:4", "active:2:4", "active:4:4",
+                     "active:3:2", "active:3:8")
+
+
+def parse_variant(spec: str) -> dict:
+    """``"active:3:4"`` -> PolicyConfig overrides ``{views, num_views, zoom}``; ValueError if malformed."""
+    parts = str(spec).split(":")
+    try:
+        views, k, zoom = parts[0], int(parts[1]), float(parts[2])
+        if len(parts) != 3 or views not in ("fixed", "active") or k < 1 or zoom < 1:
+            raise ValueError
+    except (ValueError, IndexError):
+        raise ValueError(f"ablation variant {spec!r}: expected 'fixed|active:K:zoom' with K >= 1 and "
+                         f"zoom >= 1, e.g. 'active:3:4'") from None
+    return {"views": views, "num_views": k, "zoom": zoom}
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     steps: int = 2000
@@ -72,10 +90,23 @@ class TrainConfig:
     # torch CPU threads during the run (None: torch's default). On a machine shared with other jobs
     # one thread can be many times faster than two: idle OpenMP threads spin for busy cores.
     threads: int | None = None
+    # Fraction of batches whose fine stage uses one of ``ablation_variants`` (drawn uniformly) instead
+    # of the policy's own views: the evaluation's test-time switches (fixed views, K, zoom) are then
+    # inside the training distribution, so an ablation measures perception, not a train/test shift.
+    # The paper trains each ablation separately; one model with switches is the CPU-budget version.
+    ablation_mix: float = 0.0
+    ablation_variants: tuple[str, ...] = ABLATION_VARIANTS
 
     def __post_init__(self):
         if self.threads is not None:
             positive_int("threads", self.threads)
+        if not 0.0 <= float(self.ablation_mix) <= 1.0:
+            raise ValueError(f"ablation_mix: expected a fraction in [0, 1], got {self.ablation_mix!r}")
+        object.__setattr__(self, "ablation_variants", tuple(self.ablation_variants))
+        for spec in self.ablation_variants:
+            parse_variant(spec)
+        if self.ablation_mix > 0 and not self.ablation_variants:
+            raise ValueError("ablation_mix > 0 needs at least one ablation variant")
         for name in ("steps", "batch_size", "val_every", "save_every", "val_samples"):
             positive_int(name, getattr(self, name))
         for name in ("lr", "grad_clip", "heatmap_sigma"):
@@ -325,8 +356,10 @@ def _train(data, out: Path, config: TrainConfig, model_config, policy_config, da
         log(f"{out} is already at step {start} (>= --steps {config.steps}); nothing to train")
         return TrainResult(out, start, metrics)
 
+    variants = [dataclasses.replace(policy_config, **parse_variant(v)) for v in config.ablation_variants]
     ds = BatchDataset(train_set.samples, policy_config, config.batch_size, config.seed, config.augment,
-                      config.fine_noise, model.config.rotation_bins, config.steps)
+                      config.fine_noise, model.config.rotation_bins, config.steps,
+                      variants=variants if config.ablation_mix > 0 else (), variant_mix=config.ablation_mix)
     end = config.steps if stop_at is None else min(config.steps, positive_int("stop_at", stop_at))
     loader = torch.utils.data.DataLoader(ds, batch_size=None, sampler=range(start, end),
                                          num_workers=config.workers, collate_fn=_identity)

@@ -72,3 +72,30 @@ def test_batches_are_fixed_by_seed_and_step(sample):
     with pytest.raises(ValueError, match="different numbers of fine views"):
         collate_views([sample_views(sample, PolicyConfig(image_size=32, num_views=2), np.random.default_rng(0), 0),
                        sample_views(sample, PolicyConfig(image_size=32, num_views=3), np.random.default_rng(0), 0)])
+
+
+def test_ablation_variants_are_drawn_per_batch_at_the_requested_rate(sample):
+    from dataclasses import replace
+
+    from activevla_core.train import ABLATION_VARIANTS, TrainConfig, parse_variant
+
+    base = PolicyConfig(image_size=32)
+    variants = [replace(base, **parse_variant(v)) for v in ("active:1:4", "fixed:3:1")]
+    ds = BatchDataset([sample], base, 2, seed=3, augment_config=AugmentConfig(), fine_noise=0.0,
+                      rotation_bins=72, steps=400, variants=variants, variant_mix=0.25)
+    chosen = [ds.policy_for(s) for s in range(400)]
+    share = np.mean([c is not base for c in chosen])
+    assert 0.18 < share < 0.32  # binomial(400, 0.25): 4 standard deviations
+    assert {id(c) for c in chosen} == {id(base), *map(id, variants)}
+    step = next(s for s, c in enumerate(chosen) if c is variants[0])
+    assert ds[step].fine_views.shape[1] == 1  # K = 1 for the whole batch
+    step = next(s for s, c in enumerate(chosen) if c is variants[1])
+    assert ds[step].fine_views.shape[1] == 3 and chosen[step].views == "fixed" and chosen[step].zoom == 1.0
+    no_mix = BatchDataset([sample], base, 2, 3, AugmentConfig(), 0.0, 72, 10, variants=variants, variant_mix=0.0)
+    assert all(no_mix.policy_for(s) is base for s in range(10))
+    assert len(ABLATION_VARIANTS) == 8 and TrainConfig(ablation_mix=0.4).ablation_mix == 0.4
+    for bad in ("zoomed:3:4", "active:0:4", "active:3:0.5", "active:3"):
+        with pytest.raises(ValueError, match="ablation variant"):
+            TrainConfig(ablation_mix=0.5, ablation_variants=(bad,))
+    with pytest.raises(ValueError, match="ablation_mix"):
+        TrainConfig(ablation_mix=1.5)

@@ -108,14 +108,23 @@ class BatchDataset(torch.utils.data.Dataset):
 
     Use with ``DataLoader(ds, batch_size=None, sampler=range(start, steps), num_workers=w)``: each
     worker renders whole batches; the batch content depends only on (seed, step).
+
+    ``variants`` / ``variant_mix``: with probability ``variant_mix`` a batch's fine stage uses one of
+    the ``variants`` (PolicyConfigs differing in views / K / zoom, drawn uniformly) instead of
+    ``policy``; the whole batch shares it, so its K fine views stack.
     """
 
     def __init__(self, samples: list[Sample], policy: PolicyConfig, batch_size: int, seed: int,
-                 augment_config: AugmentConfig, fine_noise: float, rotation_bins: int, steps: int):
+                 augment_config: AugmentConfig, fine_noise: float, rotation_bins: int, steps: int,
+                 variants: Sequence[PolicyConfig] = (), variant_mix: float = 0.0):
         if not samples:
             raise ValueError("training: no samples")
+        if not 0.0 <= float(variant_mix) <= 1.0 or (variant_mix > 0 and not variants):
+            raise ValueError(f"variant_mix: a fraction in [0, 1] with at least one variant, got {variant_mix!r}")
         self.samples = samples
         self.policy = policy
+        self.variants = list(variants)
+        self.variant_mix = float(variant_mix)
         self.batch_size = positive_int("batch_size", batch_size)
         self.seed = int(seed)
         self.augment = augment_config
@@ -129,8 +138,18 @@ class BatchDataset(torch.utils.data.Dataset):
     def indices(self, step: int) -> np.ndarray:
         return np.random.default_rng([self.seed, int(step)]).integers(0, len(self.samples), self.batch_size)
 
+    def policy_for(self, step: int) -> PolicyConfig:
+        """The perception config of batch ``step`` (the policy's, or an ablation variant)."""
+        if not self.variants or self.variant_mix == 0:
+            return self.policy
+        rng = np.random.default_rng([self.seed, int(step), 2])
+        if rng.random() >= self.variant_mix:
+            return self.policy
+        return self.variants[int(rng.integers(len(self.variants)))]
+
     def __getitem__(self, step: int) -> ViewBatch:
         rng = np.random.default_rng([self.seed, int(step), 1])
+        policy = self.policy_for(step)
         items = []
         for i in self.indices(step):
             original = self.samples[int(i)]
@@ -138,10 +157,10 @@ class BatchDataset(torch.utils.data.Dataset):
             if len(s.cloud) == 0:  # moved entirely out of the box (tiny clouds only): use the original
                 s = original
             try:
-                items.append(sample_views(s, self.policy, rng, self.fine_noise, self.rotation_bins))
+                items.append(sample_views(s, policy, rng, self.fine_noise, self.rotation_bins))
             except ValueError:
                 if s is original:
                     raise
                 # the moved scene left no visible view around the target: this draw is not usable
-                items.append(sample_views(original, self.policy, rng, self.fine_noise, self.rotation_bins))
+                items.append(sample_views(original, policy, rng, self.fine_noise, self.rotation_bins))
         return collate_views(items)
