@@ -4,8 +4,10 @@ subscribers, frame, rate), nodes (endpoints and parameters) and frames.
     python -m activevla_ros.docs_gen            # rewrite msgs_docs/
     python -m activevla_ros.docs_gen --check    # exit 1 if msgs_docs/ is out of date (CI)
 
-Sources: :data:`activevla_ros.nodes.graph.ENDPOINTS` / ``FRAMES`` / ``EXTERNAL`` and each node
-module's ``PARAMETERS``; the tests check that the running nodes declare exactly these.
+Sources: :data:`activevla_ros.nodes.graph.ENDPOINTS` / ``SIM_BRIDGE`` / ``FRAMES`` / ``EXTERNAL``
+and each node module's ``PARAMETERS`` (sim_bridge: its ``SimNodeParams``); the tests check that the
+running nodes declare exactly these. Documenting sim_bridge imports ``sim_bridge.node`` here (and so
+pybullet, the ``[sim]`` extra): the graph's own nodes never import it.
 """
 
 from __future__ import annotations
@@ -17,7 +19,15 @@ import sys
 from pathlib import Path
 
 from activevla_ros.nodes import NODE_MODULES
-from activevla_ros.nodes.graph import ENDPOINTS, EXTERNAL, FRAMES, Endpoint
+from activevla_ros.nodes.graph import (
+    ENDPOINTS,
+    EXTERNAL,
+    FRAMES,
+    SIM_BRIDGE,
+    SIM_BRIDGE_MODULE,
+    SIM_BRIDGE_NODE,
+    Endpoint,
+)
 from activevla_ros.runtime import qos as q
 from activevla_ros.runtime.params import parameter_type
 
@@ -47,15 +57,26 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+# Every documented node: the graph's six, then the simulator.
+DOCUMENTED: dict[str, tuple[Endpoint, ...]] = {**ENDPOINTS, SIM_BRIDGE_NODE: SIM_BRIDGE}
+MODULES: dict[str, str] = {**NODE_MODULES, SIM_BRIDGE_NODE: SIM_BRIDGE_MODULE}
+
+
+def _parameter_classes(module) -> tuple:
+    """The node module's (prefix, typed config) pairs; sim_bridge declares ``SimNodeParams``."""
+    declared = getattr(module, "PARAMETERS", None)
+    return declared if declared is not None else (("", module.SimNodeParams),)
+
+
 def node_parameters(node: str) -> list[tuple[str, str, str, str]]:
     """(name, type, default, description) of every parameter the node declares, in order."""
-    module = importlib.import_module(NODE_MODULES[node])
+    module = importlib.import_module(MODULES[node])
     rows = [("use_sim_time", "bool", "false", "follow /clock, not the wall clock")]
-    for prefix, cls in module.PARAMETERS:
+    for prefix, cls in _parameter_classes(module):
         for f in dataclasses.fields(cls):
             default = f.default_factory() if f.default is dataclasses.MISSING else f.default
             rows.append((prefix + f.name, parameter_type(default), _literal(default), f.metadata.get("doc", "")))
-    for e in ENDPOINTS[node]:
+    for e in DOCUMENTED[node]:
         if e.parameter and e.parameter not in {r[0] for r in rows}:
             rows.append((e.parameter, "string", _literal(e.topic), f"topic ({e.msg_type})"))
     return rows
@@ -73,14 +94,19 @@ def _literal(value) -> str:
 
 def topics_page() -> str:
     topics: dict[str, dict] = {}
-    for node, endpoints in ENDPOINTS.items():
+    for node, endpoints in DOCUMENTED.items():
         for e in endpoints:
             t = topics.setdefault(e.topic, {"type": e.msg_type, "pubs": [], "subs": [], "qos": {}, "frame": "",
                                             "rate": "", "meaning": ""})
             (t["pubs"] if e.direction == "pub" else t["subs"]).append(node)
             for p in e.qos:
                 t["qos"].setdefault(describe_qos(p), []).append(f"{node} ({e.direction})")
-            if e.direction == "pub" or not t["meaning"]:
+            if node == SIM_BRIDGE_NODE and t["meaning"]:
+                # The graph's words stay first; what the simulator publishes on the topic is added.
+                if e.direction == "pub" and e.description != t["meaning"]:
+                    t["meaning"] += f"; sim_bridge: {e.description}"
+                t["frame"], t["rate"] = t["frame"] or e.frame, t["rate"] or e.rate
+            elif e.direction == "pub" or not t["meaning"]:
                 t["frame"], t["rate"], t["meaning"] = e.frame, e.rate or t["rate"], e.description
     rows = []
     for topic in sorted(topics, key=lambda s: (s.startswith("/{"), s)):
@@ -92,9 +118,9 @@ def topics_page() -> str:
         rows.append([f"`{display(topic)}`", f"`{t['type']}`", pubs, subs, qos_text, t["frame"], t["rate"],
                      t["meaning"]])
     return (HEADER + "# Topics\n\nEvery topic of the node graph (names are parameters `topics.<key>` of "
-            "each node; these are the defaults). Per-step topics carry the stamp of the step's point "
-            "cloud.\n\n" + _table(["topic", "type", "publishers", "subscribers", "QoS", "frame", "rate",
-                                   "meaning"], rows))
+            "each node; these are the defaults) and of the simulator `sim_bridge` (fixed names). Per-step "
+            "topics carry the stamp of the step's point cloud.\n\n"
+            + _table(["topic", "type", "publishers", "subscribers", "QoS", "frame", "rate", "meaning"], rows))
 
 
 def _endpoint_row(e: Endpoint) -> list[str]:
@@ -105,11 +131,13 @@ def _endpoint_row(e: Endpoint) -> list[str]:
 def nodes_page() -> str:
     parts = [HEADER, "# Nodes\n\nOne node per module in `activevla_ros/nodes/`. Run with `ros2 run activevla_ros "
              "<node>` (ROS 2), `activevla-<node>` or `python -m activevla_ros.nodes.<node>` (DDS backend); "
-             "all together with `ros2 launch activevla_ros robot.launch.py` / `activevla launch robot`.\n"]
-    for node, endpoints in ENDPOINTS.items():
-        module = importlib.import_module(NODE_MODULES[node])
+             "all together with `ros2 launch activevla_ros robot.launch.py` / `activevla launch robot`. "
+             "The simulator `sim_bridge` (module `sim_bridge.node`) stands in for the cameras, the robot "
+             "and ros2_control; `activevla launch sim` starts it with the six.\n"]
+    for node, endpoints in DOCUMENTED.items():
+        module = importlib.import_module(MODULES[node])
         summary = (module.__doc__ or "").strip().split("\n\n")[0].replace("\n", " ")
-        parts.append(f"\n## {node}\n\n{summary}\n\nModule `{NODE_MODULES[node]}`.\n")
+        parts.append(f"\n## {node}\n\n{summary}\n\nModule `{MODULES[node]}`.\n")
         for direction, title in (("sub", "Subscriptions"), ("pub", "Publishers")):
             rows = [_endpoint_row(e) for e in endpoints if e.direction == direction]
             if rows:

@@ -22,11 +22,14 @@ coarse_localizer:
     step_timeout_s: 60.0
     device: cpu
     torch_threads: 1
+    visualize: true                # /activevla/coarse/preview (rgb8); false on a busy robot computer
+    preview_scale: 2               # preview tile = image_size x 2
 
 viewpoint_planner:
   ros__parameters:
     cloud_cache_size: 10
     wait_s: 5.0
+    visualize: true                # /activevla/view_markers (MarkerArray)
 
 zoom_renderer:
   ros__parameters:
@@ -38,6 +41,8 @@ action_inference:
     device: cpu
     torch_threads: 1
     tf_timeout_s: 0.5
+    visualize: true                # /activevla/fine/preview (rgb8) and /activevla/target_markers
+    preview_scale: 2
 
 arm_controller:
   ros__parameters:

@@ -7,12 +7,19 @@ PoseStamped on ``/activevla/target_pose`` plus the gripper / collision flags on
 ``/activevla/action_flags`` (JointState), both with the step's stamp.
 
 Steps announced ``cancelled`` are dropped: a new instruction preempted them.
+
+With ``visualize`` (default) each step also publishes ``/activevla/fine/preview`` (rgb8 strip of the
+fine views, best first, with their heatmaps and peaks) and ``/activevla/target_markers`` (the target
+gripper and TCP axes; :mod:`activevla_ros.visual`). The step's OK diagnostic carries ``stage_ms``
+(wall time of the step's work from the complete parts to the last message, previews included) and
+``visual_ms`` (the previews and markers alone).
 """
 
 from __future__ import annotations
 
 import functools
 import sys
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +29,7 @@ from activevla_core.policy import infer_action
 from activevla_ros import interfaces as m
 from activevla_ros.conversions import image_to_view, make_header, point_from_msg
 from activevla_ros.runtime import TransformBuffer, TransformException, run_node
+from activevla_ros.visual import preview_image, target_markers
 
 from .common import GraphNode, PolicyParams, StepParts, fmt_stamp, load_model, param, stamp_of, world_stamp
 from .graph import WORLD_FRAME
@@ -36,11 +44,16 @@ class InferenceParams:
     device: str = param("cpu", "torch device of the model")
     torch_threads: int = param(1, "torch CPU threads (0: torch's default)")
     warmup: bool = param(True, "run the model once at start-up so that the first step is not slow")
+    visualize: bool = param(True, "publish /activevla/fine/preview and /activevla/target_markers each step "
+                                  "(false saves their CPU time)")
+    preview_scale: int = param(2, "preview tile = image_size x preview_scale pixels (nearest upscaling)")
 
     def __post_init__(self):
         if not (self.tf_timeout_s >= 0 and self.wait_s > 0 and self.torch_threads >= 0):
             raise ValueError(f"tf_timeout_s >= 0, wait_s > 0, torch_threads >= 0 expected, got "
                              f"{self.tf_timeout_s}, {self.wait_s}, {self.torch_threads}")
+        if self.preview_scale < 1:
+            raise ValueError(f"preview_scale: expected an integer >= 1, got {self.preview_scale}")
 
 
 # The parameters the node declares (prefix, typed config); msgs_docs/nodes.md lists them.
@@ -75,6 +88,9 @@ class ActionInference(GraphNode):
         self.last_done = 0
         self.target_pub = self.publisher("target_pose")
         self.flags_pub = self.publisher("action_flags")
+        visualize = self.params.visualize
+        self.preview_pub = self.publisher("fine_preview") if visualize else None
+        self.markers_pub = self.publisher("target_markers") if visualize else None
         self.subscribe("step", self.on_step)
         self.subscribe("critical_point", self.on_point)
         self.subscribe("views", self.on_views)
@@ -150,6 +166,7 @@ class ActionInference(GraphNode):
 
     # ---------------------------------------------------------------- the stage
     def _infer(self, stamp: int, parts: dict) -> None:
+        t0 = time.perf_counter()
         self.last_done = stamp
         n = parts["views"]
         cameras = []
@@ -169,9 +186,17 @@ class ActionInference(GraphNode):
         self.flags_pub.publish(action_flags_message(header, action.gripper_open, action.avoid_collision,
                                                     extras["gripper_open"][1], extras["avoid_collision"][1]))
         self.target_pub.publish(target_pose(action.position, action.quaternion, header))
+        visual_ms = 0.0
+        if self.preview_pub is not None:
+            t_vis = time.perf_counter()
+            self.preview_pub.publish(preview_image(views, fine.heatmaps, self.params.preview_scale,
+                                                   make_header("", stamp)))
+            self.markers_pub.publish(target_markers(header, action.position, action.quaternion, action.gripper_open))
+            visual_ms = (time.perf_counter() - t_vis) * 1e3
         self.ok("action", stamp=fmt_stamp(stamp), position=np.round(action.position, 4).tolist(),
                 gripper_open=action.gripper_open, avoid_collision=action.avoid_collision,
-                score=f"{fine.score:.4g}")
+                score=f"{fine.score:.4g}", stage_ms=f"{(time.perf_counter() - t0) * 1e3:.1f}",
+                visual_ms=f"{visual_ms:.1f}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,6 +12,11 @@ again is no new instruction (``ros2 topic pub`` repeats it every second).
 
 ``gate_on_controller: false`` (replaying a bag without a controller) starts a step on every new
 cloud.
+
+With ``visualize`` (default) each step also publishes ``/activevla/coarse/preview``: an rgb8 strip
+of the three coarse renders with their heatmaps and peaks (:func:`activevla_ros.visual.preview_image`).
+The step's OK diagnostic carries ``stage_ms`` (wall time of the step's work, preview included) and
+``visual_ms`` (the preview alone).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from activevla_core.pointcloud import PointCloud
 from activevla_core.policy import localize
 from activevla_ros.conversions import make_header, pointcloud2_to_cloud, to_image, to_point_stamped
 from activevla_ros.runtime import run_node
+from activevla_ros.visual import preview_image
 
 from .common import GraphNode, PolicyParams, fmt_stamp, load_model, param, stamp_of
 from .graph import WORLD_FRAME
@@ -40,12 +46,16 @@ class LocalizerParams:
     device: str = param("cpu", "torch device of the model")
     torch_threads: int = param(1, "torch CPU threads (0: torch's default)")
     warmup: bool = param(True, "run the model once at start-up so that the first step is not slow")
+    visualize: bool = param(True, "publish /activevla/coarse/preview each step (false saves its CPU time)")
+    preview_scale: int = param(2, "preview tile = image_size x preview_scale pixels (nearest upscaling)")
 
     def __post_init__(self):
         if not self.step_timeout_s > 0:
             raise ValueError(f"step_timeout_s: expected > 0, got {self.step_timeout_s}")
         if self.torch_threads < 0:
             raise ValueError(f"torch_threads: expected >= 0, got {self.torch_threads}")
+        if self.preview_scale < 1:
+            raise ValueError(f"preview_scale: expected an integer >= 1, got {self.preview_scale}")
 
 
 # The parameters the node declares (prefix, typed config); msgs_docs/nodes.md lists them.
@@ -70,6 +80,7 @@ class CoarseLocalizer(GraphNode):
         self.step_pub = self.publisher("step")
         self.heatmap_pub = self.publisher("heatmaps")
         self.point_pub = self.publisher("critical_point")
+        self.preview_pub = self.publisher("coarse_preview") if self.params.visualize else None
         self.subscribe("instruction", self.on_instruction)
         self.subscribe("points", self.on_points)
         if self.params.gate_on_controller:
@@ -148,6 +159,7 @@ class CoarseLocalizer(GraphNode):
             if c is None or c.state != IDLE or self.in_flight or stamp <= c.motion_end:
                 return
         self.last_step = stamp
+        t0 = time.perf_counter()
         try:
             result = localize(self.model, cloud, self.instruction, self.config)
         except ValueError as exc:
@@ -158,10 +170,17 @@ class CoarseLocalizer(GraphNode):
         heatmaps = np.ascontiguousarray(result.heatmaps.transpose(1, 2, 0), dtype=np.float32)
         self.heatmap_pub.publish(to_image(heatmaps, "32FC3", make_header("", stamp), own=True))
         self.point_pub.publish(to_point_stamped(result.critical_point, header))
+        visual_ms = 0.0
+        if self.preview_pub is not None:
+            t_vis = time.perf_counter()
+            self.preview_pub.publish(preview_image(result.views, result.heatmaps, self.params.preview_scale,
+                                                   make_header("", stamp)))
+            visual_ms = (time.perf_counter() - t_vis) * 1e3
         if self.params.gate_on_controller:
             self.in_flight, self.in_flight_since = stamp, time.monotonic()
         self.ok("step started", stamp=fmt_stamp(stamp), critical_point=np.round(result.critical_point, 4).tolist(),
-                score=f"{result.score:.4g}")
+                score=f"{result.score:.4g}", stage_ms=f"{(time.perf_counter() - t0) * 1e3:.1f}",
+                visual_ms=f"{visual_ms:.1f}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -82,6 +82,11 @@ _STEP_SUB = _sub("step", STEP_TOPIC, "diagnostic_msgs/msg/DiagnosticArray", LATC
 _CRITICAL_SUB = _sub("critical_point", "/activevla/critical_point", "geometry_msgs/msg/PointStamped", STEP_DATA,
                      WORLD_FRAME, "once per step", "p_f of the coarse stage")
 _FINE_IMAGE = "/activevla/fine/view{index}/image"
+# Visual debugging (issue #7), off with the node's ``visualize: false``. Previews are latched
+# (transient local, depth 1) so that a viewer opened between steps (Foxglove, RViz with durability
+# transient local) gets the last one at once; volatile readers match too. Markers are step data.
+PREVIEW = qos.LATCHED
+_VISUALIZE = " (visualize: true)"
 _FINE_INFO = "/activevla/fine/view{index}/camera_info"
 FINE_FRAME = "activevla_fine_view{index}_optical_frame"
 
@@ -109,6 +114,10 @@ ENDPOINTS: dict[str, tuple[Endpoint, ...]] = {
              "once per step", "32FC3: coarse probabilities of the top, front, right views"),
         _pub("critical_point", "/activevla/critical_point", "geometry_msgs/msg/PointStamped", STEP_DATA,
              WORLD_FRAME, "once per step", "p_f, stamp of the step's cloud"),
+        _pub("coarse_preview", "/activevla/coarse/preview", "sensor_msgs/msg/Image", PREVIEW, "",
+             "once per step" + _VISUALIZE, "rgb8: the top, front, right coarse renders side by side, each with "
+             "its heatmap overlaid (turbo, blended by value) and its peak crossed; tile = image_size x "
+             "preview_scale"),
         _DIAG,
     ),
     "viewpoint_planner": (
@@ -116,6 +125,11 @@ ENDPOINTS: dict[str, tuple[Endpoint, ...]] = {
         _CRITICAL_SUB,
         _pub("views", "/activevla/views", "geometry_msgs/msg/PoseArray", STEP_DATA, WORLD_FRAME,
              "once per step", "world_T_cam of the fine cameras (optical frames), best first"),
+        _pub("view_markers", "/activevla/view_markers", "visualization_msgs/msg/MarkerArray", STEP_DATA,
+             WORLD_FRAME, "once per step" + _VISUALIZE, "DELETEALL; ns candidates: SPHERE_LIST of every "
+             "icosphere candidate coloured by its A-VS score (turbo, min-max over the eligible ones; grey: "
+             "invalid or occluded); ns chosen: ARROW camera -> p_f per fine view, id = rank (best first); "
+             "ns critical_point: SPHERE"),
         _DIAG,
     ),
     "zoom_renderer": (
@@ -145,6 +159,13 @@ ENDPOINTS: dict[str, tuple[Endpoint, ...]] = {
              "once per step", "keyframe TCP pose, stamp of the step's cloud"),
         _pub("action_flags", "/activevla/action_flags", "sensor_msgs/msg/JointState", STEP_DATA, "",
              "once per step", "name [gripper_open, avoid_collision], position 1.0 / 0.0, effort = probability"),
+        _pub("fine_preview", "/activevla/fine/preview", "sensor_msgs/msg/Image", PREVIEW, "",
+             "once per step" + _VISUALIZE, "rgb8: the fine views side by side (best first), each with its fine "
+             "heatmap overlaid and its peak crossed; tile = image_size x preview_scale"),
+        _pub("target_markers", "/activevla/target_markers", "visualization_msgs/msg/MarkerArray", STEP_DATA,
+             WORLD_FRAME, "once per step" + _VISUALIZE, "DELETEALL; ns target: LINE_LIST gripper at the target "
+             "TCP pose (z approach, y opening; green open, red closed); ns target_axes: LINE_LIST of the TCP "
+             "axes (x red, y green, z blue)"),
         _DIAG,
     ),
     "arm_controller": (
@@ -172,6 +193,51 @@ ENDPOINTS: dict[str, tuple[Endpoint, ...]] = {
 NODE_NAMES: tuple[str, ...] = tuple(ENDPOINTS)
 
 
+# ------------------------------------------------------------------ the simulator (docs and sim_bridge)
+# sim_bridge (sim_bridge/node.py) is not a graph node: the launcher starts it only for `sim`, and the
+# graph's code never imports it. Its topics are declared here so that msgs_docs documents them next
+# to the graph's and sim_bridge can take its names from one place. Its topics are fixed (no
+# ``topics.<key>`` parameters): they are the names of the real drivers the sim stands in for.
+SIM_BRIDGE_NODE = "sim_bridge"
+SIM_BRIDGE_MODULE = "sim_bridge.node"
+SIM_CAMERA = qos.RELIABLE.with_depth(2)  # lossless on one machine, and a slow reader holds only two frames
+
+
+def _sim(key, topic, msg_type, direction, profile, frame="", rate="", description="") -> Endpoint:
+    return Endpoint(key, topic, msg_type, direction, profile, frame, rate, description, fixed=True)
+
+
+SIM_BRIDGE: tuple[Endpoint, ...] = (
+    _sim("color_image", "/{camera}/color/image_raw", "sensor_msgs/msg/Image", "pub", SIM_CAMERA,
+         "<cam>_color_optical_frame", "camera_hz", "rgb8 of a sim camera, one stamp per capture"),
+    _sim("depth_image", "/{camera}/aligned_depth_to_color/image_raw", "sensor_msgs/msg/Image", "pub", SIM_CAMERA,
+         "<cam>_color_optical_frame", "camera_hz", "16UC1 millimetres (0 = no return), D455-like noise and holes"),
+    _sim("camera_info", "/{camera}/color/camera_info", "sensor_msgs/msg/CameraInfo", "pub", SIM_CAMERA,
+         "<cam>_color_optical_frame", "camera_hz", "plumb_bob, zero distortion"),
+    _sim("joint_states", "/joint_states", "sensor_msgs/msg/JointState", "pub", qos.RELIABLE, "", "joint_state_hz",
+         "the simulated arm's joints and fingers (URDF names)"),
+    _sim("tf", "/tf", "tf2_msgs/msg/TFMessage", "pub", qos.TF, WORLD_FRAME, "joint_state_hz",
+         "world -> TCP frame and world -> wrist_color_optical_frame"),
+    _sim("tf_static", "/tf_static", "tf2_msgs/msg/TFMessage", "pub", qos.TF_STATIC, WORLD_FRAME, "on reset",
+         "world -> <cam>_color_optical_frame of the static rig cameras"),
+    _sim("clock", "/clock", "rosgraph_msgs/msg/Clock", "pub", qos.CLOCK, "", "joint_state_hz",
+         "sim time (continues across resets, never goes back)"),
+    _sim("task_instruction", "/sim/task_instruction", "std_msgs/msg/String", "pub", qos.LATCHED, "", "on reset",
+         "the task's language instruction"),
+    _sim("success", "/sim/success", "std_msgs/msg/Bool", "pub", qos.LATCHED, "", "on reset and on change",
+         "whether the task's success check holds"),
+    _sim("arm_trajectory", "/arm_controller/joint_trajectory", "trajectory_msgs/msg/JointTrajectory", "sub",
+         qos.RELIABLE, "", "on demand", "followed on receipt (a new one replaces it, an empty one holds)"),
+    _sim("gripper_trajectory", "/gripper_controller/joint_trajectory", "trajectory_msgs/msg/JointTrajectory",
+         "sub", qos.RELIABLE, "", "on demand", "finger joints, followed on receipt"),
+    _sim("reset", "/sim/reset", "std_msgs/msg/String", "sub", qos.RELIABLE, "", "on demand",
+         "a task name or JSON {task, seed, variation}: builds a new scene"),
+    _DIAG,
+)
+SIM_TOPICS: dict[str, str] = {e.key: e.topic for e in SIM_BRIDGE}
+"""sim_bridge's topic names by key (``{camera}`` to fill in): ``SIM_TOPICS["color_image"].format(camera=c)``."""
+
+
 @dataclass(frozen=True)
 class Frame:
     name: str
@@ -188,22 +254,34 @@ FRAMES: tuple[Frame, ...] = (
           "colour optical frame of a rig camera (realsense-ros naming; z forward, x right, y down); "
           "aligned depth shares it"),
     Frame("wrist_color_optical_frame", WORLD_FRAME, "robot / sim_bridge", "/tf", "the wrist camera, moving"),
+    Frame("<tcp_frame>", WORLD_FRAME, "robot_state_publisher / sim_bridge", "/tf",
+          "the arm's TCP (panda_hand_tcp, j2s6s200_tcp): z along the approach, y along the finger opening, "
+          "origin between the fingertips; the target pose and target_markers use this convention"),
     Frame(FINE_FRAME.replace("{index}", "<i>"), WORLD_FRAME, "zoom_renderer", "/tf",
           "fine view i of a step, stamped with the step's cloud stamp (look up at that stamp)"),
 )
 
 # Who is on the other end of the topics the graph only publishes or only subscribes to (docs).
 EXTERNAL: dict[str, tuple[str, str]] = {  # topic -> (publishers, subscribers)
-    "/{camera}/color/image_raw": ("camera driver (realsense-ros) / sim_bridge", ""),
-    "/{camera}/aligned_depth_to_color/image_raw": ("camera driver (realsense-ros) / sim_bridge", ""),
-    "/{camera}/color/camera_info": ("camera driver (realsense-ros) / sim_bridge", ""),
-    "/tf": ("robot_state_publisher / sim_bridge", "rviz"),
-    "/tf_static": ("calibration (static_transform_publisher) / sim_bridge", ""),
-    "/joint_states": ("robot driver (joint_state_broadcaster) / sim_bridge", ""),
+    "/{camera}/color/image_raw": ("camera driver (realsense-ros)", ""),
+    "/{camera}/aligned_depth_to_color/image_raw": ("camera driver (realsense-ros)", ""),
+    "/{camera}/color/camera_info": ("camera driver (realsense-ros)", ""),
+    "/tf": ("robot_state_publisher", "rviz"),
+    "/tf_static": ("calibration (static_transform_publisher)", ""),
+    "/joint_states": ("robot driver (joint_state_broadcaster)", ""),
+    "/clock": ("", "every node with use_sim_time"),
     INSTRUCTION_TOPIC: ("user: `activevla say` / `ros2 topic pub` / a bag", ""),
     "/activevla/stop": ("user: `ros2 topic pub --once /activevla/stop std_msgs/msg/Empty`", ""),
     "/activevla/coarse/heatmaps": ("", "visualisation"),
-    "/{controller}/joint_trajectory": ("", "ros2_control joint_trajectory_controller / sim_bridge"),
-    "/gripper_controller/joint_trajectory": ("", "sim_bridge (finger joints)"),
+    "/activevla/coarse/preview": ("", "rviz / foxglove (Image), closed-loop demo"),
+    "/activevla/fine/preview": ("", "rviz / foxglove (Image), closed-loop demo"),
+    "/activevla/view_markers": ("", "rviz / foxglove (MarkerArray), closed-loop demo"),
+    "/activevla/target_markers": ("", "rviz / foxglove (MarkerArray), closed-loop demo"),
+    "/sim/reset": ("user / evaluation (`ros2 topic pub /sim/reset std_msgs/msg/String`)", ""),
+    "/sim/success": ("", "evaluation / closed-loop demo"),
+    "/sim/task_instruction": ("", "evaluation / closed-loop demo"),
+    "/arm_controller/joint_trajectory": ("arm_controller (controller_name arm_controller, as in sim)", ""),
+    "/{controller}/joint_trajectory": ("", "ros2_control joint_trajectory_controller (sim_bridge: "
+                                           "/arm_controller/joint_trajectory)"),
     "/diagnostics": ("", "rqt_robot_monitor / diagnostic_aggregator"),
 }

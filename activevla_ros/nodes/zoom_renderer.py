@@ -5,11 +5,13 @@ For each PoseArray of views it takes the cloud of the same stamp, rebuilds the p
 zooms them, renders the (K, 7, H, W) fine views and publishes, per view i: the camera pose on /tf
 (``world -> activevla_fine_view<i>_optical_frame`` at the step's stamp), its CameraInfo and the
 32FC7 image, all with the step's stamp. TF goes first so that a consumer of the image finds it.
+The step's OK diagnostic carries ``stage_ms``: wall time of zoom, render and publishing.
 """
 
 from __future__ import annotations
 
 import sys
+import time
 from dataclasses import dataclass
 
 from activevla_core.policy import fine_cameras, render_views
@@ -65,6 +67,7 @@ class ZoomRenderer(CloudJoinNode):
         self.offer(stamp, cameras_from_view_poses(matrices_from_pose_array(msg), self.config))  # raises on NaN
 
     def run_step(self, stamp: int, parts: dict) -> None:
+        t0 = time.perf_counter()
         cameras = fine_cameras(parts["views"], self.config)
         views = render_views(parts["cloud"], cameras, self.config).cpu().numpy()
         frames = [FINE_FRAME.format(index=i) for i in range(len(cameras))]
@@ -74,7 +77,8 @@ class ZoomRenderer(CloudJoinNode):
             header = make_header(frame, stamp)
             self.info_pubs[i].publish(camera_info(cam, header))
             self.image_pubs[i].publish(view_to_image(views[i], header))
-        self.ok("fine views rendered", stamp=fmt_stamp(stamp), views=len(cameras))
+        self.ok("fine views rendered", stamp=fmt_stamp(stamp), views=len(cameras),
+                stage_ms=f"{(time.perf_counter() - t0) * 1e3:.1f}")
 
 
 def main(argv: list[str] | None = None) -> int:
