@@ -96,8 +96,18 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval_merge(args: argparse.Namespace) -> int:
+    from .evaluate import markdown_table, merge_results, write_results
+
+    results, meta = merge_results(args.results)
+    write_results(results, args.out, meta)
+    print(markdown_table(results))
+    print(f"results in {args.out}")
+    return 0
+
+
 def register(subparsers) -> None:
-    """Add ``train`` and ``eval`` to the ``activevla`` command line."""
+    """Add ``train``, ``eval`` and ``eval-merge`` to the ``activevla`` command line."""
     p = subparsers.add_parser("train", help="train the policy on rosbag2 episodes (resumes an existing --out)")
     p.add_argument("--data", nargs="+", required=True, metavar="DIR", help="bag folders, or folders holding them")
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint folder (resumed if it holds a run)")
@@ -148,3 +158,8 @@ def register(subparsers) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_eval)
+
+    p = subparsers.add_parser("eval-merge", help="merge evaluation runs (variants or tasks run in parallel)")
+    p.add_argument("results", nargs="+", metavar="DIR", help="eval --out folders (or their results.json)")
+    p.add_argument("--out", required=True, help="folder for the merged results.json, results.md and charts")
+    p.set_defaults(func=_eval_merge)

@@ -261,3 +261,47 @@ def write_results(results: dict, out: str | Path, meta: dict | None = None) -> d
     for p in write_charts(results, out):
         paths[p.stem] = p
     return paths
+
+
+def read_records(path: str | Path) -> list[EpisodeRecord]:
+    """The episode records of a ``results.json`` (or of the folder holding one)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.json"
+    try:
+        data = json.loads(path.read_text())
+        records = []
+        for r in data["records"]:
+            v = r["variant"]
+            fields = {k: r[k] for k in ("task", "seed_index", "episode", "sim_seed", "success", "steps", "reason",
+                                        "instruction", "wall_s", "step_s") if k in r}
+            records.append(EpisodeRecord(Variant(v["views"], v["zoom"], v["num_views"]), **fields))
+    except OSError as exc:
+        raise ValueError(f"results {path}: cannot read ({exc.strerror or exc})") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"results {path}: not a results.json of `activevla eval` ({exc})") from None
+    return records
+
+
+def merge_results(paths: Sequence[str | Path]) -> tuple[dict, dict]:
+    """One result from several evaluation runs (e.g. variants or tasks run in parallel processes):
+    their episodes aggregated together, plus the merged ``meta``. Refuses the same (variant, task,
+    seed group, episode) twice and runs of different checkpoints or robots."""
+    records, metas, seen = [], [], {}
+    for p in paths:
+        for r in read_records(p):
+            key = (r.variant, r.task, r.seed_index, r.episode)
+            if key in seen:
+                raise ValueError(f"merge: {r.variant.label} {r.task} group {r.seed_index} episode {r.episode} is in "
+                                 f"both {seen[key]} and {p}")
+            seen[key] = p
+            records.append(r)
+        d = Path(p) / "results.json" if Path(p).is_dir() else Path(p)
+        metas.append(json.loads(d.read_text()).get("meta") or {})
+    for key in ("checkpoint", "robot"):
+        values = {m.get(key) for m in metas if m.get(key) is not None}
+        if len(values) > 1:
+            raise ValueError(f"merge: the runs differ in {key}: {sorted(map(str, values))}")
+    meta = {k: v for m in metas for k, v in m.items()}
+    meta["merged_from"] = [str(p) for p in paths]
+    return aggregate(records), meta

@@ -15,6 +15,7 @@ from activevla_core.evaluate import (
     eval_seeds,
     make_variants,
     markdown_table,
+    merge_results,
     parse_list,
     write_results,
 )
@@ -116,3 +117,23 @@ def test_std_is_over_seed_groups_not_episodes():
     stats = aggregate(recs)["variants"][0]["tasks"]["a"]
     assert stats["mean"] == pytest.approx(0.5) and stats["std"] == 0.0
     assert np.isclose(stats["per_seed"][0], 0.5)
+
+
+def test_merging_runs_equals_aggregating_their_episodes_together(tmp_path):
+    recs = records()
+    active = [r for r in recs if r.variant == ACTIVE]
+    fixed = [r for r in recs if r.variant == FIXED]
+    write_results(aggregate(active), tmp_path / "a", {"checkpoint": "ck", "robot": "panda"})
+    write_results(aggregate(fixed), tmp_path / "b", {"checkpoint": "ck", "robot": "panda"})
+    merged, meta = merge_results([tmp_path / "a", tmp_path / "b" / "results.json"])
+    whole = aggregate(active + fixed)
+    assert merged["variants"] == whole["variants"] and merged["tasks"] == whole["tasks"]
+    assert meta["checkpoint"] == "ck" and len(meta["merged_from"]) == 2
+    with pytest.raises(ValueError, match="is in both"):
+        merge_results([tmp_path / "a", tmp_path / "a"])
+    write_results(aggregate(fixed), tmp_path / "c", {"checkpoint": "other"})
+    with pytest.raises(ValueError, match="differ in checkpoint"):
+        merge_results([tmp_path / "a", tmp_path / "c"])
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(ValueError, match="not a results.json"):
+        merge_results([tmp_path / "bad.json"])
