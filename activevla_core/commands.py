@@ -97,9 +97,9 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _eval_merge(args: argparse.Namespace) -> int:
-    from .evaluate import markdown_table, merge_results, write_results
+    from .evaluate import markdown_table, merge_results, parse_list, write_results
 
-    results, meta = merge_results(args.results)
+    results, meta = merge_results(args.results, parse_list("--tasks", args.tasks) if args.tasks else None)
     write_results(results, args.out, meta)
     print(markdown_table(results))
     print(f"results in {args.out}")
@@ -162,4 +162,5 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("eval-merge", help="merge evaluation runs (variants or tasks run in parallel)")
     p.add_argument("results", nargs="+", metavar="DIR", help="eval --out folders (or their results.json)")
     p.add_argument("--out", required=True, help="folder for the merged results.json, results.md and charts")
+    p.add_argument("--tasks", help="comma-separated: only these tasks' episodes")
     p.set_defaults(func=_eval_merge)

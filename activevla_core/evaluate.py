@@ -283,13 +283,16 @@ def read_records(path: str | Path) -> list[EpisodeRecord]:
     return records
 
 
-def merge_results(paths: Sequence[str | Path]) -> tuple[dict, dict]:
+def merge_results(paths: Sequence[str | Path], tasks: Sequence[str] | None = None) -> tuple[dict, dict]:
     """One result from several evaluation runs (e.g. variants or tasks run in parallel processes):
-    their episodes aggregated together, plus the merged ``meta``. Refuses the same (variant, task,
-    seed group, episode) twice and runs of different checkpoints or robots."""
+    their episodes (only those of ``tasks`` when given) aggregated together, plus the merged
+    ``meta``. Refuses the same (variant, task, seed group, episode) twice and runs of different
+    checkpoints or robots."""
     records, metas, seen = [], [], {}
     for p in paths:
         for r in read_records(p):
+            if tasks is not None and r.task not in tasks:
+                continue
             key = (r.variant, r.task, r.seed_index, r.episode)
             if key in seen:
                 raise ValueError(f"merge: {r.variant.label} {r.task} group {r.seed_index} episode {r.episode} is in "
@@ -302,6 +305,9 @@ def merge_results(paths: Sequence[str | Path]) -> tuple[dict, dict]:
         values = {m.get(key) for m in metas if m.get(key) is not None}
         if len(values) > 1:
             raise ValueError(f"merge: the runs differ in {key}: {sorted(map(str, values))}")
+    if not records:
+        which = " of tasks " + ", ".join(tasks) if tasks else ""
+        raise ValueError(f"merge: no episodes{which} in {[str(p) for p in paths]}")
     meta = {k: v for m in metas for k, v in m.items()}
     meta["merged_from"] = [str(p) for p in paths]
     return aggregate(records), meta

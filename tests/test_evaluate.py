@@ -129,6 +129,10 @@ def test_merging_runs_equals_aggregating_their_episodes_together(tmp_path):
     whole = aggregate(active + fixed)
     assert merged["variants"] == whole["variants"] and merged["tasks"] == whole["tasks"]
     assert meta["checkpoint"] == "ck" and len(meta["merged_from"]) == 2
+    only_b, _ = merge_results([tmp_path / "a", tmp_path / "b"], tasks=["b"])
+    assert only_b["tasks"] == ["b"] and only_b["variants"] == aggregate([r for r in recs if r.task == "b"])["variants"]
+    with pytest.raises(ValueError, match="no episodes of tasks zz"):
+        merge_results([tmp_path / "a"], tasks=["zz"])
     with pytest.raises(ValueError, match="is in both"):
         merge_results([tmp_path / "a", tmp_path / "a"])
     write_results(aggregate(fixed), tmp_path / "c", {"checkpoint": "other"})
