@@ -111,11 +111,13 @@ def read_policy_config(path: str | Path, model_config=None) -> PolicyConfig:
             return PolicyConfig()
         return PolicyConfig(bounds=model_config.workspace_bounds, image_size=model_config.image_size)
     try:
-        d = json.loads(f.read_text())
+        d = json.loads(f.read_text(encoding="utf-8"))
+        if not isinstance(d, dict) or not isinstance(d.get("selection", {}), dict):
+            raise TypeError(f"expected a JSON object with a 'selection' object, got {type(d).__name__}")
         sel = ViewSelectionConfig(**{k: tuple(v) if isinstance(v, list) else v
                                      for k, v in d.pop("selection", {}).items()})
         return PolicyConfig(**d, selection=sel)
-    except (json.JSONDecodeError, TypeError) as exc:
+    except (UnicodeDecodeError, TypeError, ValueError) as exc:  # JSONDecodeError is a ValueError
         raise ValueError(f"{f}: not a valid policy configuration ({exc})") from None
 
 

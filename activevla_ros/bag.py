@@ -198,6 +198,11 @@ def record(output: str | Path, topics: list[str] | None = None, *, duration_s: f
             if ready is not None and not ready.is_set() and set(expect or ()) <= set(conns):
                 ready.set()
             rt.spin_once(0.05)
+        # Stopped (Ctrl-C, SIGTERM, duration): what the readers already hold was delivered before
+        # the stop; write it rather than lose the tail of the recording.
+        drain_end = time.monotonic() + 1.0
+        while rt.spin_once(0.02) and time.monotonic() < drain_end:
+            pass
     finally:
         node.destroy_node()
         with lock:

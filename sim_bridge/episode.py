@@ -229,6 +229,10 @@ def run_episode(task: str, robot: str = "panda", seed: int = 0, config: SimConfi
             world.settle(0.3)  # let whatever was released come to rest before judging
         except MotionRefused as exc:
             result.reason = f"controller refused an action: {exc}"
+        except BaseException:  # Ctrl-C or a crash: no half-written episode is left behind
+            if recorder:
+                recorder.abort()
+            raise
         result.stable = not monitor.reason
         result.success = bool(result.stable and not result.reason and task_obj.success())
         if not result.stable:

@@ -20,7 +20,8 @@ topic                                                       type                
 ``/clock``                                                  rosgraph_msgs/Clock                   joint_state_hz
 ==========================================================  ====================================  =========
 
-The same JSON is written beside the bag's metadata as ``episode_info.json``. Episodes are written to
+The same JSON is written beside the bag's metadata as ``episode_info.json``, plus ``storage_sha256``:
+the SHA-256 of ``metadata.yaml`` and the ``.mcap`` (checked when the episode is loaded). Episodes are written to
 a temporary folder and moved into place only when kept, so a crash or a failed episode never
 leaves a half bag behind.
 """
@@ -32,6 +33,8 @@ import shutil
 from pathlib import Path
 
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+
+from activevla_core.data.bag import DIGESTS_KEY, SIDECAR, storage_digests
 
 from . import messages as m
 from .config import RecordingConfig
@@ -130,7 +133,10 @@ class EpisodeRecorder:
         self._write("/activevla/episode_info", m.string(text), seconds_to_ns(self.world.time))
         self.writer.close()
         self.writer = None
-        (self.tmp_dir / "episode_info.json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+        # The sidecar also lists the storage files' SHA-256: MCAP as written here has no CRCs, and
+        # the loader refuses a bag whose bytes changed (activevla_core.data.bag.verify_storage).
+        info[DIGESTS_KEY] = storage_digests(self.tmp_dir)
+        (self.tmp_dir / SIDECAR).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
         self.tmp_dir.rename(self.out_dir)
         _remove_if_empty(self.tmp_dir.parent)
         return self.out_dir

@@ -17,11 +17,18 @@ read the same way. Topics (``BagTopics``; names are settings):
   RealSense colour stream is rectified, and the sim's has none).
 
 Stamps are header stamps in nanoseconds (the bag's receive times are not used).
+
+Corrupt bags fail with a ValueError naming the bag: at opening, while reading (a damaged chunk or
+message), and, for episodes from ``sim_bridge`` (whose ``episode_info.json`` lists the SHA-256 of
+the storage files, ``storage_sha256``), before reading when a file no longer matches its digest:
+MCAP as rosbags writes it carries no CRCs, so a flipped byte inside an image would otherwise load
+as different pixels.
 """
 
 from __future__ import annotations
 
 import bisect
+import hashlib
 import json
 import re
 from dataclasses import dataclass, field
@@ -94,8 +101,61 @@ class BagStreams:
     camera_info: dict[str, dict[int, object]] = field(default_factory=dict)  # camera -> stamp -> CameraInfo
 
 
+SIDECAR = "episode_info.json"
+DIGESTS_KEY = "storage_sha256"
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def storage_digests(bag: str | Path) -> dict[str, str]:
+    """SHA-256 of every file of a bag folder but the sidecar itself (what the recorder stores)."""
+    bag = Path(bag)
+    return {f.name: file_sha256(f) for f in sorted(bag.iterdir()) if f.is_file() and f.name != SIDECAR}
+
+
+def verify_storage(path: Path) -> None:
+    """ValueError if the sidecar lists digests and a listed file is missing or differs."""
+    sidecar = path / SIDECAR
+    if not sidecar.is_file():
+        return
+    try:
+        info = json.loads(sidecar.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: {SIDECAR} is not valid JSON ({exc})") from None
+    digests = info.get(DIGESTS_KEY) if isinstance(info, dict) else None
+    for name, digest in (digests or {}).items():
+        f = path / name
+        if not f.is_file():
+            raise ValueError(f"{path}: {name} is missing (listed in {SIDECAR})")
+        if file_sha256(f) != digest:
+            raise ValueError(f"{path}: {name} does not match the SHA-256 recorded with the episode: the file is "
+                             "corrupt or was modified")
+
+
+def _messages(reader, conns, path: Path):
+    """``reader.messages(connections=conns)``, a damaged bag reported as a ValueError naming it."""
+    it = iter(reader.messages(connections=conns))
+    while True:
+        try:
+            item = next(it)
+        except StopIteration:
+            return
+        except Exception as exc:  # noqa: BLE001 - rosbags / mcap / zstd raise their own types
+            raise ValueError(f"{path}: corrupt bag, reading failed ({type(exc).__name__}: {exc})") from None
+        yield item
+
+
 def _decode(reader, conn, raw):
-    return reader.deserialize(raw, conn.msgtype)
+    try:
+        return reader.deserialize(raw, conn.msgtype)
+    except Exception as exc:  # noqa: BLE001 - a damaged payload fails deep in the CDR decoder
+        raise ValueError(f"corrupt message on {conn.topic} ({type(exc).__name__}: {exc})") from None
 
 
 def camera_names(topic_names, topics: BagTopics) -> list[str]:
@@ -115,6 +175,7 @@ def open_reader(path: str | Path) -> AnyReader:
     path = Path(path)
     if not (path / "metadata.yaml").is_file():
         raise ValueError(f"{path}: not a rosbag2 folder (no metadata.yaml)")
+    verify_storage(path)
     try:
         reader = AnyReader([path], default_typestore=TYPESTORE)
         reader.open()
@@ -147,38 +208,41 @@ def read_streams(reader: AnyReader, path: Path, topics: BagTopics, cameras: tupl
     grip, avoid = ([], []), ([], [])
     instruction, info = None, {}
     cam_info: dict[str, dict[int, object]] = {c: {} for c in cams}
-    for conn, t_log, raw in reader.messages(connections=conns):
-        msg = _decode(reader, conn, raw)
+    for conn, t_log, raw in _messages(reader, conns, path):
         topic = conn.topic
-        if topic == topics.joint_states:
-            if names is None:
-                names = list(msg.name)
-            elif list(msg.name) != names:
-                raise ValueError(f"{path}: {topic} changes its joint names mid-episode")
-            js_t.append(stamp_ns(msg.header) or t_log)
-            js_q.append(np.asarray(msg.position, dtype=np.float64))
-            js_v.append(np.asarray(msg.velocity, dtype=np.float64))
-        elif topic in (topics.gripper_open, topics.avoid_collision):
-            target = grip if topic == topics.gripper_open else avoid
-            target[0].append(t_log)  # std_msgs/Bool has no header: the log time is its stamp
-            target[1].append(bool(msg.data))
-        elif topic == topics.instruction:
-            instruction = str(msg.data)
-        elif topic == topics.episode_info:
-            try:
-                info = json.loads(msg.data)
-            except json.JSONDecodeError:
-                info = {}
-        elif topic in (topics.tf, topics.tf_static):
-            for tr in msg.transforms:
-                t, r = tr.transform.translation, tr.transform.rotation
-                T = transform_from([t.x, t.y, t.z], [r.x, r.y, r.z, r.w])
-                if topic == topics.tf_static:
-                    tree.set_static(tr.header.frame_id, tr.child_frame_id, T)
-                else:
-                    tree.add(tr.header.frame_id, tr.child_frame_id, stamp_ns(tr.header), T)
-        else:
-            cam_info[info_topics[topic]][stamp_ns(msg.header)] = msg
+        try:
+            msg = _decode(reader, conn, raw)
+            if topic == topics.joint_states:
+                if names is None:
+                    names = list(msg.name)
+                elif list(msg.name) != names:
+                    raise ValueError(f"{path}: {topic} changes its joint names mid-episode")
+                js_t.append(stamp_ns(msg.header) or t_log)
+                js_q.append(np.asarray(msg.position, dtype=np.float64))
+                js_v.append(np.asarray(msg.velocity, dtype=np.float64))
+            elif topic in (topics.gripper_open, topics.avoid_collision):
+                target = grip if topic == topics.gripper_open else avoid
+                target[0].append(t_log)  # std_msgs/Bool has no header: the log time is its stamp
+                target[1].append(bool(msg.data))
+            elif topic == topics.instruction:
+                instruction = str(msg.data)
+            elif topic == topics.episode_info:
+                try:
+                    info = json.loads(msg.data)
+                except json.JSONDecodeError:
+                    info = {}
+            elif topic in (topics.tf, topics.tf_static):
+                for tr in msg.transforms:
+                    t, r = tr.transform.translation, tr.transform.rotation
+                    T = transform_from([t.x, t.y, t.z], [r.x, r.y, r.z, r.w])
+                    if topic == topics.tf_static:
+                        tree.set_static(tr.header.frame_id, tr.child_frame_id, T)
+                    else:
+                        tree.add(tr.header.frame_id, tr.child_frame_id, stamp_ns(tr.header), T)
+            else:
+                cam_info[info_topics[topic]][stamp_ns(msg.header)] = msg
+        except ValueError as exc:  # a damaged value (a zero quaternion, a reshape): say where
+            raise _named(exc, path, topic) from None
     if not js_t:
         raise ValueError(f"{path}: {topics.joint_states} holds no messages")
     order = np.argsort(js_t, kind="stable")
@@ -245,9 +309,12 @@ def read_frames(reader: AnyReader, streams: BagStreams, topics: BagTopics, stamp
         role[topics.depth.format(camera=cam)] = (cam, "depth")
     conns = [by_topic[t] for t in role]
     parts: dict[tuple[str, int], dict] = {}
-    for conn, _, raw in reader.messages(connections=conns):
+    for conn, _, raw in _messages(reader, conns, streams.path):
         cam, kind = role[conn.topic]
-        msg = _decode(reader, conn, raw)
+        try:
+            msg = _decode(reader, conn, raw)
+        except ValueError as exc:
+            raise _named(exc, streams.path, conn.topic) from None
         t = stamp_ns(msg.header)
         if t in stamps[cam]:
             parts.setdefault((cam, t), {})[kind] = msg
@@ -258,18 +325,29 @@ def read_frames(reader: AnyReader, streams: BagStreams, topics: BagTopics, stamp
             if "color" not in got or "depth" not in got:
                 raise ValueError(f"{streams.path}: camera {cam!r} at {t * 1e-9:.6f} s lacks its "
                                  f"{'colour' if 'color' not in got else 'depth'} image with the same stamp")
-            color, depth_msg = got["color"], got["depth"]
-            info = streams.camera_info[cam][t]
-            rgb = _rgb(color)
-            depth, scale = _depth(depth_msg)
-            if rgb.shape[:2] != depth.shape:
-                raise ValueError(f"{streams.path}: camera {cam!r}: colour {rgb.shape[1]}x{rgb.shape[0]} and "
-                                 f"depth {depth.shape[1]}x{depth.shape[0]} differ (depth must be aligned)")
             try:
-                world_T_cam = streams.tf.lookup(world_frame, color.header.frame_id, t)
-            except TransformError as exc:
-                raise ValueError(f"{streams.path}: camera {cam!r} pose: {exc}") from None
-            K = np.asarray(info.k, dtype=np.float64).reshape(3, 3)
-            camera = Camera.from_K(K, int(info.width), int(info.height), world_T_cam)
-            frames[(cam, t)] = RGBDFrame(rgb, depth, camera, depth_scale=scale)
+                frames[(cam, t)] = _frame(streams, cam, t, got["color"], got["depth"], world_frame)
+            except ValueError as exc:
+                raise _named(exc, streams.path, f"camera {cam!r} at {t * 1e-9:.6f} s") from None
     return frames
+
+
+def _frame(streams: BagStreams, cam: str, t: int, color, depth_msg, world_frame: str) -> RGBDFrame:
+    info = streams.camera_info[cam][t]
+    rgb = _rgb(color)
+    depth, scale = _depth(depth_msg)
+    if rgb.shape[:2] != depth.shape:
+        raise ValueError(f"{streams.path}: camera {cam!r}: colour {rgb.shape[1]}x{rgb.shape[0]} and "
+                         f"depth {depth.shape[1]}x{depth.shape[0]} differ (depth must be aligned)")
+    try:
+        world_T_cam = streams.tf.lookup(world_frame, color.header.frame_id, t)
+    except TransformError as exc:
+        raise ValueError(f"{streams.path}: camera {cam!r} pose: {exc}") from None
+    K = np.asarray(info.k, dtype=np.float64).reshape(3, 3)
+    camera = Camera.from_K(K, int(info.width), int(info.height), world_T_cam)
+    return RGBDFrame(rgb, depth, camera, depth_scale=scale)
+
+
+def _named(exc: ValueError, path: Path, where: str) -> ValueError:
+    """``exc`` with the bag (and where in it) in its message, unless it names the bag already."""
+    return exc if str(path) in str(exc) else ValueError(f"{path}: {where}: {exc}")

@@ -4,17 +4,25 @@ Loading rebuilds the network from ``config.json`` and loads the weights strictly
 unexpected tensor, a shape that differs, an unknown config field or another format version raises
 a ValueError that names the problem and what to do. A PaliGemma checkpoint whose language comes
 from PaliGemma's tokenizer also holds ``tokenizer/`` (the tokenizer's JSON files).
+
+Corruption: safetensors has no checksum, and a flipped byte in a tensor (or a digit in
+``config.json``) would load as a silently different model. The weights file's metadata therefore
+carries ``weights_sha256`` (over every tensor's name, dtype, shape and bytes, in name order) and
+``config_sha256`` (over the config as saved, ``paligemma_path`` left out: moving the base weights
+is a legitimate edit); loading recomputes both and refuses a mismatch. Checkpoints saved before
+the digests existed load without the check.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from .config import FORMAT_VERSION, ModelConfig
@@ -47,6 +55,23 @@ def _check_metrics(metrics) -> dict:
     return json.loads(text)
 
 
+def weights_digest(state: dict[str, torch.Tensor]) -> str:
+    """SHA-256 (hex) over every tensor's name, dtype, shape and bytes, in name order."""
+    h = hashlib.sha256()
+    for name in sorted(state):
+        t = state[name].detach().to("cpu").contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}\n".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def config_digest(config: ModelConfig) -> str:
+    """SHA-256 (hex) of the config as saved, without ``paligemma_path`` (a location, not the model)."""
+    d = config.to_dict()
+    d.pop("paligemma_path", None)
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
 def save_pretrained(model: ActiveVLAModel, path: str | Path, metrics: dict | None = None) -> Path:
     """Write the checkpoint folder; returns its path."""
     metrics = _check_metrics(metrics)
@@ -55,7 +80,8 @@ def save_pretrained(model: ActiveVLAModel, path: str | Path, metrics: dict | Non
         raise ValueError(f"checkpoint: {path} exists and is not a folder")
     path.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
-    meta = {"format": "pt", "activevla_format_version": str(FORMAT_VERSION)}
+    meta = {"format": "pt", "activevla_format_version": str(FORMAT_VERSION),
+            "weights_sha256": weights_digest(state), "config_sha256": config_digest(model.config)}
     _write_atomic(path / WEIGHTS_FILE, lambda p: save_file(state, str(p), metadata=meta))
     _write_atomic(path / CONFIG_FILE, lambda p: p.write_text(model.config.to_json() + "\n"))
     _write_atomic(path / METRICS_FILE, lambda p: p.write_text(json.dumps(metrics, indent=2) + "\n"))
@@ -67,9 +93,13 @@ def read_config(path: str | Path) -> ModelConfig:
     """The ModelConfig of a checkpoint folder."""
     f = _need_file(Path(path), CONFIG_FILE)
     try:
-        return ModelConfig.from_json(f.read_text())
+        text = f.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"checkpoint {path}: {CONFIG_FILE} is not UTF-8 text (corrupt?) ({exc})") from None
+    try:
+        return ModelConfig.from_json(text)
     except ValueError as exc:
-        raise ValueError(f"checkpoint {path}: {exc}") from None
+        raise ValueError(f"checkpoint {path}: {CONFIG_FILE}: {exc}") from None
 
 
 def read_metrics(path: str | Path) -> dict:
@@ -128,10 +158,18 @@ def load_pretrained(cls, path: str | Path, device: torch.device | str = "cpu") -
     model = cls(config, load_backbone_weights=False, tokenizer_path=tokenizer if tokenizer.is_dir() else None)
     try:
         state = load_file(str(weights))
+        with safe_open(str(weights), "pt") as f:
+            meta = f.metadata() or {}
     except (SafetensorError, OSError) as exc:
         raise ValueError(f"checkpoint {path}: {WEIGHTS_FILE} is not a readable safetensors file "
                          f"({exc})") from None
     check_state_matches(state, model.state_dict(), str(path))
+    if "weights_sha256" in meta and weights_digest(state) != meta["weights_sha256"]:
+        raise ValueError(f"checkpoint {path}: {WEIGHTS_FILE} does not match the checksum saved with it (the "
+                         "file is corrupt or was modified); restore it from a good copy or re-save the model")
+    if "config_sha256" in meta and config_digest(config) != meta["config_sha256"]:
+        raise ValueError(f"checkpoint {path}: {CONFIG_FILE} is not the config saved with {WEIGHTS_FILE} (corrupt "
+                         "or edited); restore the config.json saved with these weights")
     bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
     if bad:
         raise ValueError(f"checkpoint {path}: NaN or inf in {len(bad)} weight(s): {_listing(bad)}")

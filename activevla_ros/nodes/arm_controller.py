@@ -6,7 +6,13 @@ the plan (move, or retreat / transit / approach) go out as ONE ``trajectory_msgs
 on ``/<controller_name>/joint_trajectory``, checked with :func:`check_trajectory` first; a gripper
 change goes out on ``topics.gripper_trajectory`` (finger joints hold until the arm arrives, then
 move). ``MotionRefused`` (unreachable, outside the workspace, a limit) publishes nothing: an ERROR
-diagnostic, a log line and ``idle`` with result ``refused``.
+diagnostic, a log line and ``idle`` with result ``refused``. So does an announced step whose target
+and flags do not all arrive within ``wait_s`` (a stage after the localizer died or dropped it): the
+localizer then starts the next step at once instead of waiting for its ``step_timeout_s``.
+
+Joint states no arm can report (positions beyond the joint limits, velocities far beyond the
+datasheet's, NaN / inf) and targets whose quaternion is not of unit length are dropped as corrupt:
+nothing is ever planned, nor a halt, from them.
 
 State on ``/activevla/controller/state`` (latched): ``busy`` from publishing until the joints
 reach the goal and stop (or ``settle_timeout_s`` after the planned end: result ``timeout``), then
@@ -39,6 +45,7 @@ from activevla_core.control import (
     TrajectoryStep,
     check_trajectory,
 )
+from activevla_core.control.executor import CURRENT_STATE_SLACK
 from activevla_ros.conversions import make_header, matrix_from_pose, to_joint_trajectory
 from activevla_ros.runtime import run_node, time_to_ns
 from activevla_ros.runtime.backend import get_message
@@ -54,6 +61,10 @@ from .messages import (
     parse_action_flags,
     parse_step,
 )
+
+INCOMPLETE = "incomplete step"  # the reason of a refusal for parts that never came
+QUATERNION_TOLERANCE = 1e-3  # |q| may differ from 1 by this (float32 round trips stay far below)
+MAX_READING_SPEED = 2.0  # joint-state velocities beyond this many times the datasheet limit are corrupt
 
 
 @dataclass(frozen=True)
@@ -178,10 +189,25 @@ class ArmController(GraphNode):
         if not np.isfinite(pos).all():
             raise ValueError("joint_states: NaN or inf positions")
         q = self.model.q_from_joint_state(names, pos)
+        # A reading no arm can give is corrupt, not a state to plan (or halt) from.
+        model = self.model
+        outside = (q < model.lower - CURRENT_STATE_SLACK) | (q > model.upper + CURRENT_STATE_SLACK)
+        if outside.any():
+            j = int(np.flatnonzero(outside)[0])
+            raise ValueError(f"joint_states: {model.arm_joint_names[j]} at {q[j]:.4f} rad is outside its limits "
+                             f"[{model.lower[j]:.4f}, {model.upper[j]:.4f}]: not a valid reading")
         vel = np.asarray(msg.velocity, dtype=np.float64)
         qd = None
-        if len(vel) == len(names) and np.isfinite(vel).all():
-            qd = self.model.q_from_joint_state(names, vel)
+        if len(vel) == len(names):
+            if not np.isfinite(vel).all():
+                raise ValueError("joint_states: NaN or inf velocities")
+            qd = model.q_from_joint_state(names, vel)
+            fast = np.abs(qd) > MAX_READING_SPEED * model.velocity_limits
+            if fast.any():
+                j = int(np.flatnonzero(fast)[0])
+                raise ValueError(f"joint_states: {model.arm_joint_names[j]} moving at {qd[j]:.4g} rad/s, over "
+                                 f"{MAX_READING_SPEED:g} x its limit {model.velocity_limits[j]:.4g}: "
+                                 "not a valid reading")
         width = None
         fingers = self.model.gripper_joint_names
         if fingers and all(f in names for f in fingers):
@@ -210,7 +236,14 @@ class ArmController(GraphNode):
             raise ValueError("target pose: zero stamp")
         if msg.header.frame_id.strip("/") != self.params.base_frame:
             raise ValueError(f"target pose in frame {msg.header.frame_id!r}, expected {self.params.base_frame!r}")
-        self._add(stamp, "target", matrix_from_pose(msg))  # raises on NaN / zero quaternion
+        target = matrix_from_pose(msg)  # raises on NaN / zero quaternion
+        o = msg.pose.orientation
+        norm = float(np.linalg.norm([o.x, o.y, o.z, o.w]))
+        if abs(norm - 1.0) > QUATERNION_TOLERANCE:
+            # The policy sends unit quaternions; another length means a corrupt message, and
+            # normalising it would turn noise into a confident orientation.
+            raise ValueError(f"target pose: quaternion of length {norm:.6g}, expected a unit quaternion")
+        self._add(stamp, "target", target)
 
     def on_flags(self, msg) -> None:
         stamp = stamp_of(msg)
@@ -223,9 +256,18 @@ class ArmController(GraphNode):
         self.halt("stopped")
 
     def on_timer(self) -> None:
-        for stamp, missing in self.steps.expired(quiet=("step",)):
-            self.drop(f"step {fmt_stamp(stamp)}: no {' / '.join(missing)} within {self.params.wait_s} s",
-                      level="warn")
+        for stamp, missing in self.steps.expired():
+            announced = self.params.require_step and "step" not in missing
+            if not announced or set(missing) != {"target", "flags"}:  # only the announcement came: an
+                self.drop(f"step {fmt_stamp(stamp)}: no {' / '.join(missing)} within {self.params.wait_s} s",
+                          level="warn")  # earlier stage dropped the step, and said so
+            if announced and stamp == self.latest_started and self.motion is None:
+                # The step is over for the controller: say so at once, rather than leave the localizer
+                # waiting for its step_timeout_s (a node downstream of it died, or dropped the step).
+                self.handled = max(self.handled, stamp)
+                self._publish_state(ControllerState(IDLE, stamp, "refused", self.state.motion_end,
+                                                    f"{INCOMPLETE}: no {' / '.join(missing)} within "
+                                                    f"wait_s={self.params.wait_s} s"))
         m = self.motion
         if m is None:
             return
@@ -322,7 +364,8 @@ class ArmController(GraphNode):
             # The halt would pass a joint limit: hold the current position instead (the drive's own
             # limit handling takes over) rather than command a motion that fails the check.
             self.drop(f"halt: {exc}; holding position instead")
-            trajectory = JointTrajectory(np.zeros(1), q[None], np.zeros((1, q.size)), np.zeros((1, q.size)),
+            hold = np.clip(q, self.model.lower, self.model.upper)  # readings may sit a hair past a limit
+            trajectory = JointTrajectory(np.zeros(1), hold[None], np.zeros((1, q.size)), np.zeros((1, q.size)),
                                          self.model.arm_joint_names)
         header = make_header("", 0)
         self.trajectory_pub.publish(to_joint_trajectory(

@@ -3,7 +3,10 @@ caches, and the drop-with-a-diagnostic discipline of DESIGN.md §11.
 
 A node subclasses :class:`GraphNode`; its callbacks go through :meth:`GraphNode.guarded`, so bad
 input (a ValueError, e.g. a wrong encoding or a NaN pose, or a TF LookupError) becomes a logged
-drop with an ERROR / WARN on ``/diagnostics`` and the node keeps running.
+drop with an ERROR / WARN on ``/diagnostics`` and the node keeps running. Two checks hold for
+every input before its callback runs (:meth:`GraphNode.subscribe`): a stamp more than
+``MAX_FUTURE_S`` ahead of the node clock is refused (one would make every later step look stale),
+and so is a cloud outside ``world`` or the workspace box (fusion never produces one).
 """
 
 from __future__ import annotations
@@ -16,7 +19,10 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
+import numpy as np
+
 from activevla_ros.runtime import Diagnostics, Node, get_message, time_to_ns
+from activevla_ros.runtime.clock import MAX_FUTURE_S, ahead_of
 
 from .graph import ENDPOINTS, WORLD_FRAME, Endpoint
 
@@ -75,11 +81,28 @@ class PolicyParams:
             if need_checkpoint:
                 raise ValueError("policy.checkpoint: this node needs a checkpoint folder (set it in the "
                                  "parameter YAML or with -p policy.checkpoint:=PATH)")
-            return dataclasses.replace(PolicyConfig(), **overrides) if overrides else PolicyConfig()
+            return _override(PolicyConfig(), overrides)
         from activevla_core.model.checkpoint import read_config
 
-        base = read_policy_config(self.checkpoint, read_config(self.checkpoint))
-        return dataclasses.replace(base, **overrides) if overrides else base
+        try:
+            base = read_policy_config(self.checkpoint, read_config(self.checkpoint))
+        except ValueError as exc:
+            raise ValueError(f"policy.checkpoint {self.checkpoint!r}: {exc}") from None
+        return _override(base, overrides)
+
+
+_PARAMETER_OF = {"bounds": "workspace_bounds"}  # PolicyConfig field -> policy.* parameter
+
+
+def _override(base, overrides: dict):
+    """``base`` with ``overrides``, applied one by one first so that an error names its parameter."""
+    for key, value in overrides.items():
+        try:
+            dataclasses.replace(base, **{key: value})
+        except ValueError as exc:
+            text = str(exc).removeprefix(f"{key}: ")
+            raise ValueError(f"policy.{_PARAMETER_OF.get(key, key)}: {text}") from None
+    return dataclasses.replace(base, **overrides) if overrides else base
 
 
 def load_model(checkpoint: str, device: str, threads: int):
@@ -89,6 +112,10 @@ def load_model(checkpoint: str, device: str, threads: int):
 
     from activevla_core.model import ActiveVLAModel
 
+    try:
+        torch.empty(0, device=device)  # an unknown or absent device fails here, not in the first step
+    except (RuntimeError, AssertionError) as exc:  # torch's errors for "tpu", or cuda without a GPU
+        raise ValueError(f"device: {device!r} is not usable here ({exc})") from None
     if threads > 0:
         torch.set_num_threads(threads)
     return ActiveVLAModel.from_pretrained(checkpoint, device).eval()
@@ -112,6 +139,38 @@ def world_stamp(msg, what: str) -> int:
 
 def fmt_stamp(ns: int) -> str:
     return f"{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}"
+
+
+def check_not_future(stamp: int, now: int, what: str) -> None:
+    """ValueError if ``stamp`` (ns) is more than ``MAX_FUTURE_S`` after the node clock ``now`` (ns).
+
+    Steps are ordered by stamp ("newer than the last step"): one message from the future would make
+    every real one after it stale and stall the graph."""
+    ahead = ahead_of(stamp, now)
+    if ahead:
+        raise ValueError(f"{what}: stamp {fmt_stamp(stamp)} is {ahead:.1f} s ahead of this node's clock (at "
+                         f"most {MAX_FUTURE_S:g} s allowed): clocks out of sync, or a corrupt message")
+
+
+# Fusion crops every cloud to the workspace box; points beyond it by more than float32 rounding of
+# the box edges come from another workspace setting or a corrupt message.
+CLOUD_BOUNDS_TOLERANCE_M = 1e-3
+
+
+def check_cloud_in_workspace(msg, bounds, what: str = "cloud") -> None:
+    """ValueError unless every finite point of the PointCloud2 ``msg`` lies in the workspace box
+    ``bounds`` (2, 3) (within :data:`CLOUD_BOUNDS_TOLERANCE_M`). A step must never run on a cloud the
+    graph's fusion could not have produced: its critical point and views would be arbitrary."""
+    from activevla_ros.conversions import from_pointcloud2
+
+    xyz, _ = from_pointcloud2(msg)
+    if len(xyz) == 0:
+        return  # the reader's own check reports an empty cloud
+    lo, hi = np.asarray(bounds, dtype=np.float64)
+    outside = ((xyz < lo - CLOUD_BOUNDS_TOLERANCE_M) | (xyz > hi + CLOUD_BOUNDS_TOLERANCE_M)).any(axis=1)
+    if outside.any():
+        raise ValueError(f"{what}: {int(outside.sum())} of {len(xyz)} points outside the workspace box "
+                         f"min={lo.tolist()} max={hi.tolist()} (a cloud of another workspace, or corrupt)")
 
 
 class StampMissing(LookupError):
@@ -289,11 +348,32 @@ class GraphNode(ReportingNode):
         e = self._endpoint("pub", key)
         return self.create_publisher(get_message(e.msg_type), self.topic(key, **fields), profile or e.qos[0])
 
+    def workspace_bounds(self):
+        """The workspace box (2, 3) the node's clouds must lie in: its PolicyConfig's (``self.config``,
+        set before it subscribes to ``points``)."""
+        config = getattr(self, "config", None)
+        if config is None:
+            raise ValueError(f"{self.get_name()}: subscribes to clouds without a PolicyConfig in self.config")
+        return config.bounds_array
+
     def subscribe(self, key: str, callback: Callable[[Any], None], profile=None, **fields) -> list:
-        """One subscription per declared QoS profile (or ``profile``), callbacks guarded."""
+        """One subscription per declared QoS profile (or ``profile``), callbacks guarded. Before the
+        callback, stamped messages from the future (:func:`check_not_future`) are dropped, and so are
+        clouds (``points``) outside the frame ``world`` or the workspace box
+        (:func:`check_cloud_in_workspace`): the same contract for every reader of the fused cloud."""
         e = self._endpoint("sub", key)
         topic = self.topic(key, **fields)
-        guarded = self.guarded(callback, topic)
+
+        def checked(msg, callback=callback):
+            header = getattr(msg, "header", None)
+            if header is not None:
+                check_not_future(time_to_ns(header.stamp), time_to_ns(self.get_clock().now()), topic)
+            if key == "points":
+                world_stamp(msg, "cloud")
+                check_cloud_in_workspace(msg, self.workspace_bounds(), "cloud")
+            callback(msg)
+
+        guarded = self.guarded(checked, topic)
         return [self.create_subscription(get_message(e.msg_type), topic, guarded, p)
                 for p in ((profile,) if profile is not None else e.qos)]
 

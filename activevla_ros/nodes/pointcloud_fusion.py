@@ -10,7 +10,8 @@ cloud is never "newer" than any image it holds).
 
 Dropped with a diagnostic: unsupported encodings, size mismatches between colour, depth and camera
 info, zero stamps, images older than the last fused set, missing TF, and sets that fuse to an
-empty cloud.
+empty cloud. The per-set OK diagnostic carries ``stage_ms``: wall time of the camera pose lookups,
+the fusion and publishing.
 """
 
 from __future__ import annotations
@@ -152,6 +153,7 @@ class PointCloudFusion(GraphNode):
         now = time.monotonic()
         if now - self.last_publish < self.params.min_period_s:
             return
+        t0 = time.perf_counter()
         frames = [self._frame(cam, chosen[(cam, "color")], chosen[(cam, "depth")]) for cam in self.params.cameras]
         cloud = fuse_rgbd(frames, self.bounds, self.voxel_size)
         if len(cloud) == 0:
@@ -160,7 +162,8 @@ class PointCloudFusion(GraphNode):
             return
         self.points_pub.publish(cloud_to_pointcloud2(cloud, make_header(self.params.world_frame, set_stamp)))
         self.last_publish = now
-        self.ok("cloud fused", stamp=fmt_stamp(set_stamp), points=len(cloud))
+        self.ok("cloud fused", stamp=fmt_stamp(set_stamp), points=len(cloud),
+                stage_ms=f"{(time.perf_counter() - t0) * 1e3:.1f}")
 
     def _frame(self, cam: str, color: tuple[int, _Image], depth: tuple[int, _Image]) -> RGBDFrame:
         (c_stamp, c), (_, d) = color, depth

@@ -13,6 +13,18 @@ import threading
 import time as _time
 
 _NS = 1_000_000_000
+# Stamps more than this ahead of the receiver's clock are refused (node inputs, transforms): one
+# message from the future would make every real one after it look old. Clocks kept by NTP / PTP,
+# or following one /clock, agree far more closely.
+MAX_FUTURE_S = 10.0
+
+
+def ahead_of(stamp_ns: int, now_ns: int) -> float:
+    """Seconds ``stamp_ns`` is beyond ``now_ns + MAX_FUTURE_S`` allows (0.0: acceptable). A clock at 0
+    (sim time before the first /clock) cannot judge: nothing is ahead of it."""
+    if now_ns <= 0 or stamp_ns <= now_ns + int(MAX_FUTURE_S * _NS):
+        return 0.0
+    return (stamp_ns - now_ns) / _NS
 
 
 def _to_ns(seconds, nanoseconds) -> int:

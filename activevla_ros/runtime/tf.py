@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from . import qos
-from .clock import time_to_ns
+from .clock import ahead_of, time_to_ns
 
 
 class TransformException(LookupError):
@@ -130,10 +130,19 @@ class TransformCache:
             link.insert(stamp, pose, self._cache_ns)
             self._cond.notify_all()
 
-    def set_message(self, tf_message, is_static: bool) -> None:
-        """Add every transform of a TFMessage; malformed entries are skipped (returns their errors)."""
+    def set_message(self, tf_message, is_static: bool, now_ns: int = 0) -> list[str]:
+        """Add every transform of a TFMessage; malformed entries are skipped (returns their errors).
+
+        With the receiver's clock ``now_ns``, transforms stamped more than ``MAX_FUTURE_S`` ahead of
+        it are skipped too: one would push the real history of its link out of the cache window
+        (static ones would replace a calibration with a corrupt sample)."""
         errors = []
         for t in tf_message.transforms:
+            ahead = ahead_of(time_to_ns(t.header.stamp), now_ns)
+            if ahead:
+                errors.append(f"transform {t.header.frame_id!r} -> {t.child_frame_id!r}: stamp {ahead:.1f} s "
+                              "ahead of this node's clock")
+                continue
             try:
                 self.set_transform(t, is_static)
             except ValueError as exc:

@@ -34,6 +34,7 @@ against rosbags' ``serialize_cdr``.
 from __future__ import annotations
 
 import array
+import keyword
 import struct
 import sys
 
@@ -185,7 +186,13 @@ class Codec:
     def _field(self, enc, dec, name: str, desc) -> None:
         from rosbags.interfaces import Nodetype
 
+        # The generated source embeds field names and bounds: only identifiers and integers may get
+        # in (the definitions are the bundled Jazzy ones, but the exec below must not depend on it).
+        if not (isinstance(name, str) and name.isidentifier() and not keyword.iskeyword(name)):
+            raise CodecError(f"{self.cls.__name__}: field name {name!r} is not a Python identifier")
         node, rest = desc
+        if node in (Nodetype.ARRAY, Nodetype.SEQUENCE) and not isinstance(rest[1], int):
+            raise CodecError(f"{self.cls.__name__}.{name}: array bound {rest[1]!r} is not an integer")
         enc(f"x = m.{name}")
         if node == Nodetype.NAME:
             c = self._nested(rest)
@@ -232,6 +239,8 @@ class Codec:
 
     def _scalar(self, enc, dec, name, base_desc, target, value="x", indent=1) -> None:
         base, bound = base_desc
+        if not isinstance(bound, int):
+            raise CodecError(f"{name}: string bound {bound!r} is not an integer")
         if base == "string":
             u32 = self._struct("I")
             self._pad(enc, 4, indent)

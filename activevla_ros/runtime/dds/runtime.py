@@ -263,9 +263,12 @@ class DdsTfBuffer:
         self.cache = TransformCache(cache_time_s)
         tfm = get_message_class("tf2_msgs/msg/TFMessage")
         log = node.get_logger()
-        for topic, profile, static in (("/tf", qos.TF, False), ("/tf_static", qos.TF_STATIC, True)):
+        for name, profile, static in (("/tf", qos.TF, False), ("/tf_static", qos.TF_STATIC, True)):
+            # Remaps apply, as rcl applies them to tf2_ros' listener (``-r /tf:=/robot/tf``).
+            topic = node.resolve_topic(name)
+
             def on_tf(msg, static=static, topic=topic):
-                for err in self.cache.set_message(msg, static):
+                for err in self.cache.set_message(msg, static, time_to_ns(node.get_clock().now())):
                     log.warn(f"ignored a transform on {topic}: {err}", throttle_duration_sec=5.0)
             node.runtime.background_subscription(tfm, topic, profile, on_tf, log.error)
 
