@@ -9,9 +9,10 @@
   view selection; model: forward, backward, AdamW) against the model part alone, with samples/s.
 
 The scene is ``activevla_core.synthetic.table_scene`` voxelised at the policy's 4 mm, about the size
-of a fused four-camera cloud at 128 x 128. The model is freshly initialised (no checkpoint is
-shipped); its heatmaps are flatter than a trained one's, which makes the coarse back-projection's
-branch and bound search more cells, so the step times are an upper bound.
+of a fused four-camera cloud at 128 x 128. The default model is freshly initialised; its heatmaps are
+flatter than a trained one's, which makes the coarse back-projection's branch and bound search more
+cells, so its step times are an upper bound. The shipped checkpoint (``checkpoints/activevla-sim``,
+64 px views) is timed the same way when it is there.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -30,6 +33,8 @@ from activevla_core.model import ActiveVLAModel, ModelConfig, total_loss
 from activevla_core.policy import ActiveVLAPolicy, PolicyConfig
 from activevla_core.synthetic import table_scene
 from activevla_core.train import TrainConfig, training_losses
+
+SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "activevla-sim"
 
 INSTRUCTION = "put the small red block on top of the green one"
 STAGES = ("coarse", "view selection", "fine render", "action")
@@ -43,6 +48,9 @@ def run(args: argparse.Namespace) -> Report:
     cloud = voxel_downsample(scene.cloud, PolicyConfig().voxel_size)
     model = ActiveVLAModel(ModelConfig()).eval()
     _step_case(report, model, cloud, repeats)
+    if (SHIPPED / "model.safetensors").is_file():
+        shipped = ActiveVLAPolicy.from_pretrained(SHIPPED)
+        _step_case(report, shipped.model.eval(), cloud, repeats, shipped.config, "shipped checkpoint, ")
     _train_case(report, model, cloud, scene.target, max(2, repeats // 3))
     report.notes.append(f"cloud {len(cloud)} points (table_scene, 4 mm voxels); default ModelConfig "
                         f"({model.num_parameters() / 1e6:.1f} M parameters, untrained); torch "
@@ -50,9 +58,11 @@ def run(args: argparse.Namespace) -> Report:
     return report
 
 
-def _step_case(report: Report, model: ActiveVLAModel, cloud, repeats: int) -> None:
-    policies = {"active": ActiveVLAPolicy(model, PolicyConfig()),
-                "fixed": ActiveVLAPolicy(model, PolicyConfig(views="fixed"))}
+def _step_case(report: Report, model: ActiveVLAModel, cloud, repeats: int, config: PolicyConfig | None = None,
+               prefix: str = "") -> None:
+    config = config or PolicyConfig()
+    policies = {"active": ActiveVLAPolicy(model, config),
+                "fixed": ActiveVLAPolicy(model, replace(config, views="fixed"))}
     timings: dict[str, list[dict[str, float]]] = {k: [] for k in policies}
     for pol in policies.values():  # warm-up: language cache, ray caches, allocator
         pol.step(cloud, INSTRUCTION)
@@ -66,11 +76,13 @@ def _step_case(report: Report, model: ActiveVLAModel, cloud, repeats: int) -> No
         return statistics.median(t[key] for t in timings[name])
 
     stages = {k: f"{1e3 * med('active', k):.0f} ms" for k in STAGES}
-    report.add(Row("policy step, active (A-VS K=3, zoom 4)", med("active", "wall"),
-                   "fixed-view step (same model, zoom 4)", med("fixed", "wall"), goal_ratio=1.3,
+    size, k, z = config.image_size, config.num_views, f"{config.zoom:g}"
+    report.add(Row(f"{prefix}policy step {size}px, active (A-VS K={k}, zoom {z})", med("active", "wall"),
+                   f"fixed-view step (same model, zoom {z})", med("fixed", "wall"), goal_ratio=1.3,
                    extra={"active stages": "; ".join(f"{k} {v}" for k, v in stages.items())}))
     for stage in STAGES:
-        report.add(Row(f"stage: {stage} (active)", med("active", stage), f"{stage} (fixed)", med("fixed", stage)))
+        report.add(Row(f"{prefix}stage: {stage} (active)", med("active", stage), f"{stage} (fixed)",
+                       med("fixed", stage)))
 
 
 def _train_case(report: Report, model: ActiveVLAModel, cloud, target, repeats: int) -> None:

@@ -232,3 +232,15 @@ def test_every_type_builds_a_topic_with_its_sequence_uint8_type_object():
     for i, ros_type in enumerate(ALL_TYPES):
         topic = Topic(dp, f"rt/serialisation_test_{i}", get_message_class(ros_type))
         assert topic.typename == dds_type_name(ros_type)
+
+
+def test_defaults_follow_the_jazzy_msg_files_like_rclpy():
+    # geometry_msgs/Quaternion.msg: "float64 w 1" - rclpy's Quaternion() is the identity rotation
+    q = get_message_class("geometry_msgs/msg/Quaternion")()
+    assert (q.x, q.y, q.z, q.w) == (0.0, 0.0, 0.0, 1.0)
+    pose = get_message_class("geometry_msgs/msg/Pose")()
+    assert pose.orientation.w == 1.0 and pose.position.x == 0.0
+    # the default message serialises like rosbags' message with w = 1
+    store = typestore()
+    ros_q = store.types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
+    assert bytes(encode(q)) == bytes(store.serialize_cdr(ros_q, "geometry_msgs/msg/Quaternion"))

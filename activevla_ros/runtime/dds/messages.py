@@ -67,6 +67,11 @@ def _element(base_desc):
     raise ValueError(f"unsupported ROS base type {base!r} (wstring and float128 are not used here)")
 
 
+# Non-zero defaults of the Jazzy .msg files (rosbags' typestore keeps types, not defaults): rclpy's
+# Quaternion() is the identity, so ours must be too.
+MSG_DEFAULTS: dict[str, dict[str, object]] = {"geometry_msgs/msg/Quaternion": {"w": 1.0}}
+
+
 def _base_default(base: str):
     if base == "string":
         return ""
@@ -146,8 +151,11 @@ def get_message_class(ros_type: str) -> type:
         consts, fields = store.fielddefs[ros_type]
         bases = (IdlStruct,)
         namespace = IdlMeta.__prepare__(name, bases, typename=dds_type_name(ros_type))
+        overrides = MSG_DEFAULTS.get(ros_type, {})
         for field_name, desc in fields:
             annotation, factory = _field_spec(desc)
+            if field_name in overrides:
+                factory = lambda v=overrides[field_name]: v  # noqa: E731
             namespace["__annotations__"][field_name] = annotation
             namespace[field_name] = dataclasses.field(default_factory=factory)
         namespace["__module__"] = f"{pkg}.{kind}"
