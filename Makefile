@@ -26,8 +26,13 @@ $(STAMP): setup.py
 	$(PY) -m pip install -q -e ".[sim,dev]"
 	touch $(STAMP)
 
+# The closed loop: sim_bridge + the six nodes over DDS with the shipped checkpoint, 3 tasks x 2
+# episodes; prints success and per-stage latency, writes demo_out/ (index.html, one PNG per step).
+# More: make demo DEMO_ARGS="--episodes 3 --tasks press_button"; the offline perception demo alone:
+# make demo DEMO_ARGS=--offline.
+DEMO_ARGS ?=
 demo: setup
-	$(VENV)/bin/activevla demo
+	$(VENV)/bin/activevla demo $(DEMO_ARGS)
 
 test: setup
 	$(PY) -m pytest $(PYTEST_ARGS)

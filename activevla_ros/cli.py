@@ -32,10 +32,25 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from activevla_core.demo import run_perception_demo
+    if args.offline:  # the perception pipeline alone, on a synthetic scene, in this process
+        from activevla_core.demo import run_perception_demo
 
-    out = run_perception_demo(args.out, seed=args.seed)
-    print(f"pictures written to {out}")
+        out = run_perception_demo(args.out, seed=args.seed)
+        print(f"pictures written to {out}")
+        return 0
+    from activevla_core.evaluate import parse_list
+    from sim_bridge.closed_loop import GraphError
+    from sim_bridge.demo_panels import run_graph_demo
+
+    try:
+        run_graph_demo(args.checkpoint, parse_list("--tasks", args.tasks), args.episodes, args.out, args.max_steps,
+                       args.episode_timeout, args.real_time_factor)
+    except GraphError as exc:  # a node died or did not answer: its log says why
+        print(f"activevla demo: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"activevla demo: interrupted; what finished is in {args.out}", file=sys.stderr)
+        return 130
     return 0
 
 
@@ -59,9 +74,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="fewer repeats and smaller inputs (smoke run)")
     p.set_defaults(func=_bench)
 
-    p = sub.add_parser("demo", help="run the demo and write its pictures")
-    p.add_argument("--out", default="demo_out", help="folder for the pictures")
-    p.add_argument("--seed", type=int, default=0)
+    p = sub.add_parser("demo", help="closed loop: sim + the six nodes over DDS, a few episodes, pictures per step")
+    p.add_argument("--checkpoint", default="checkpoints/activevla-sim", help="policy checkpoint folder")
+    p.add_argument("--tasks", default="press_button,put_orange_in_basket,block_on_block_occluded",
+                   help="comma-separated sim tasks")
+    p.add_argument("--episodes", type=int, default=2, help="episodes per task (evaluation seeds 10000, 10001, ...)")
+    p.add_argument("--max-steps", type=int, default=10, help="policy steps before an episode counts as failed")
+    p.add_argument("--episode-timeout", type=float, default=90.0, help="wall seconds before an episode fails")
+    p.add_argument("--real-time-factor", type=float, default=1.0, help="sim seconds per wall second")
+    p.add_argument("--out", default="demo_out", help="folder for the pictures, index.html and summary.json")
+    p.add_argument("--offline", action="store_true",
+                   help="instead: the perception pipeline alone on a synthetic scene (no sim, no DDS)")
+    p.add_argument("--seed", type=int, default=0, help="--offline: scene seed")
     p.set_defaults(func=_demo)
     return parser
 

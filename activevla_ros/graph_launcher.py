@@ -12,8 +12,9 @@ sim        sim_bridge (``sim_bridge.node``) + the six; config/activevla.yaml + c
 
 Later files override earlier ones, then ``--params-file`` files, then ``-p name:=value``.
 :class:`ProcessLauncher` runs a plan as ``python -m <module> --ros-args ...`` child processes,
-prefixes their output with the node name, optionally respawns a node that died (it rejoins the
-graph: latched topics and TF static reach it again), and stops them all on SIGINT / SIGTERM.
+prefixes their output with the node name (and keeps each node's last lines for error messages),
+optionally respawns a node that died (it rejoins the graph: latched topics and TF static reach it
+again), and stops them all on SIGINT / SIGTERM.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -126,6 +128,7 @@ class ProcessLauncher:
         self.env = dict(os.environ if env is None else env, ACTIVEVLA_MIDDLEWARE="dds")
         self.out = out or sys.stdout
         self.procs: dict[str, subprocess.Popen] = {}
+        self.tails: dict[str, deque] = defaultdict(lambda: deque(maxlen=40))
         self._stop = threading.Event()
         self._lock = threading.Lock()
 
@@ -138,8 +141,14 @@ class ProcessLauncher:
 
     def _say(self, name: str, line: str) -> None:
         with self._lock:
+            self.tails[name].append(line.rstrip())
             self.out.write(f"[{name}] {line.rstrip()}\n")
             self.out.flush()
+
+    def tail(self, name: str) -> str:
+        """The last lines node ``name`` printed (or what the launcher said about it)."""
+        with self._lock:
+            return "\n".join(self.tails.get(name, ())) or "(no output)"
 
     def _pump(self, name: str, proc: subprocess.Popen) -> None:
         for line in iter(proc.stdout.readline, ""):

@@ -5,14 +5,16 @@ Publishes (all stamps are sim time, one stamp per capture instant):
 - ``/<cam>/color/image_raw`` (rgb8), ``/<cam>/aligned_depth_to_color/image_raw`` (16UC1 mm, 0 = none),
   ``/<cam>/color/camera_info`` at ``camera_hz``, frame ``<cam>_color_optical_frame`` (realsense-ros);
 - ``/joint_states`` (arm + finger joints), ``/tf`` (world -> tcp, world -> wrist camera) and
-  ``/clock`` at ``joint_state_hz``; ``/tf_static`` (static camera optical frames, transient local);
+  ``/clock`` at ``joint_state_hz``; ``/tf_static`` (static camera optical frames, transient local;
+  sent again on every reset, stamped with the sim time the new world starts at);
 - ``/sim/task_instruction`` (std_msgs/String) and ``/sim/success`` (std_msgs/Bool), both latched;
 - ``/diagnostics``: OK on progress, ERROR / WARN with the reason on every dropped message.
 
 Subscribes to ``/arm_controller/joint_trajectory`` and ``/gripper_controller/joint_trajectory``
 (trajectory_msgs/JointTrajectory; followed on receipt, a new one replaces the current one, an empty
-one holds the arm where it is) and ``/sim/reset`` (std_msgs/String: a task name or JSON
-``{"task": ..., "seed": ..., "variation": ...}``).
+one holds the arm where it is; one stamped before the last reset was planned for the previous
+scene and is dropped, while stamp 0, "start now", is always followed) and ``/sim/reset``
+(std_msgs/String: a task name or JSON ``{"task": ..., "seed": ..., "variation": ...}``).
 
 Sim time continues across resets (a new world starts where the last one ended), so nodes running
 on ``use_sim_time`` never see the clock jump back; it starts after the scene has settled, above 0,
@@ -43,6 +45,7 @@ from activevla_ros.runtime import (
     TransformBroadcaster,
     qos,
     run_node,
+    time_to_ns,
 )
 
 from .config import ALL_CAMERAS, ROBOTS, RecordingConfig, RigConfig, SimConfig
@@ -259,6 +262,7 @@ class SimBridge(ReportingNode):
             self.time_base_s += self.world.time
             self.world.close()
         self.world, self.task, self.request = world, task, req
+        self.world_start_ns = self.stamp_ns()
         self.rig = CameraRig(world, self.config.rig)
         self.gripper_plan: list[tuple[float, np.ndarray]] = []
         self.success = bool(task.success())
@@ -276,7 +280,15 @@ class SimBridge(ReportingNode):
         self.reset(parse_reset(msg.data, self.params.seed))
         self.get_logger().info(f"reset to {self.request.task!r} seed {self.request.seed}")
 
+    def check_scene(self, msg, what: str) -> None:
+        """ValueError if ``msg`` is stamped before the current world began (a step of the last scene)."""
+        stamp = time_to_ns(msg.header.stamp)
+        if 0 < stamp < self.world_start_ns:
+            raise ValueError(f"{what} stamped {stamp * 1e-9:.3f} s, before the reset at "
+                             f"{self.world_start_ns * 1e-9:.3f} s: planned for the previous scene")
+
     def on_arm(self, msg) -> None:
+        self.check_scene(msg, "arm trajectory")
         robot = self.world.robot
         try:
             trajectory = arm_trajectory(msg, self.model, robot.q(), self.params.start_tolerance_rad)
@@ -290,6 +302,7 @@ class SimBridge(ReportingNode):
         self.ok("following arm trajectory", points=len(trajectory.times), duration_s=f"{trajectory.duration:.2f}")
 
     def on_gripper(self, msg) -> None:
+        self.check_scene(msg, "gripper trajectory")
         schedule = gripper_schedule(msg, self.model)
         t0 = self.world.time
         self.gripper_plan = [(t0 + t, q) for t, q in schedule]  # an empty message cancels the plan
