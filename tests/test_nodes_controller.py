@@ -139,7 +139,8 @@ def test_refusals_and_bad_input_publish_no_motion(request, panda):
         nan.pose.position.x = float("nan")
         bad_target = [
             ("NaN", lambda s: b.target.publish(nan)),
-            ("zero quaternion", lambda s: b.target.publish(m.PoseStamped(header=make_header("world", s)))),
+            ("zero quaternion", lambda s: b.target.publish(m.PoseStamped(  # Quaternion() is the identity, as rclpy's
+                header=make_header("world", s), pose=m.Pose(orientation=m.Quaternion(w=0.0))))),
             ("expected 'world'", lambda s: b.send_step(s, good, frame="camera")),
             ("zero stamp", lambda s: b.target.publish(pose_stamped_from_matrix(good, make_header("world", 0)))),
             ("need names", lambda s: b.flags.publish(m.JointState(header=make_header("", s), name=["x"],
