@@ -76,8 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="closed loop: sim + the six nodes over DDS, a few episodes, pictures per step")
     p.add_argument("--checkpoint", default="checkpoints/activevla-sim", help="policy checkpoint folder")
-    p.add_argument("--tasks", default="press_button,put_orange_in_basket,block_on_block_occluded",
-                   help="comma-separated sim tasks")
+    p.add_argument("--tasks", default="press_button,pick_banana_among_fruit,take_cup_from_rack",
+                   help="comma-separated sim tasks (default: a direct and two occlusion-heavy ones)")
     p.add_argument("--episodes", type=int, default=2, help="episodes per task (evaluation seeds 10000, 10001, ...)")
     p.add_argument("--max-steps", type=int, default=10, help="policy steps before an episode counts as failed")
     p.add_argument("--episode-timeout", type=float, default=90.0, help="wall seconds before an episode fails")

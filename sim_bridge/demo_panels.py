@@ -315,8 +315,9 @@ img {{ margin: 2px; border: 1px solid #ddd; }}</style></head><body>
 
 # ------------------------------------------------------------------ the demo
 DEFAULT_CHECKPOINT = "checkpoints/activevla-sim"
-# One task of each kind a newcomer should see: a direct one, a pick-and-place, an occlusion-heavy one.
-DEFAULT_TASKS = ("press_button", "put_orange_in_basket", "block_on_block_occluded")
+# A direct task and two occlusion-heavy ones: the three the shipped checkpoint does best on in the
+# evaluation (README, Results), so a newcomer sees the loop succeed as well as fail.
+DEFAULT_TASKS = ("press_button", "pick_banana_among_fruit", "take_cup_from_rack")
 
 
 def step_summary(rec) -> dict:
