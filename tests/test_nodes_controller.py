@@ -107,6 +107,11 @@ def test_reachable_target_becomes_one_valid_trajectory(request, panda):
         assert np.linalg.norm(T_end[:3, 3] - T[:3, 3]) < 1e-3
         assert np.degrees(np.arccos(np.clip((np.trace(T_end[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1))) < 0.5
         assert b.wait_state(lambda s: s.state == "busy" and s.step == stamp)
+        # the "moving" report carries the planning time of the step, like the other nodes' stage_ms
+        assert b.rt.spin_until(lambda: [s for d in b.diags.msgs for s in d.status if s.message == "moving"], 5)
+        moving = [s for d in b.diags.msgs for s in d.status if s.message == "moving"][0]
+        values = {kv.key: kv.value for kv in moving.values}
+        assert float(values["stage_ms"]) > 0 and values["stamp"] == values["step"]
         assert b.gripper.msgs == []  # the gripper stays open
         b.publish_joints(q[-1])  # the robot arrives
         assert b.wait_state(lambda s: s.state == "idle" and s.result == "done" and s.motion_end > stamp)

@@ -311,6 +311,7 @@ class ArmController(GraphNode):
             raise ValueError(f"step {fmt_stamp(stamp)}: busy with step {fmt_stamp(self.motion.step)}")
         if p.max_target_age_s and self._now() - stamp > p.max_target_age_s * 1e9:
             raise ValueError(f"step {fmt_stamp(stamp)}: stale, older than max_target_age_s={p.max_target_age_s}")
+        t0 = time.perf_counter()
         joints = self._fresh_joints()
         if joints is None:
             raise ValueError(f"step {fmt_stamp(stamp)}: no joint state within {p.joint_state_timeout_s} s")
@@ -339,7 +340,9 @@ class ArmController(GraphNode):
         self.gripper_open = plan.gripper_open
         self.motion = _Motion(stamp, plan.final_q, self._now() + int((duration + p.settle_timeout_s) * 1e9), "done")
         self._publish_state(ControllerState(BUSY, stamp, "", self.state.motion_end))
-        self.ok("moving", step=fmt_stamp(stamp), segments=" ".join(plan.labels), duration_s=f"{duration:.2f}")
+        # stage_ms: IK + Ruckig + checks + publishing, as the other step nodes report their stage
+        self.ok("moving", step=fmt_stamp(stamp), stamp=fmt_stamp(stamp), segments=" ".join(plan.labels),
+                duration_s=f"{duration:.2f}", stage_ms=f"{1e3 * (time.perf_counter() - t0):.1f}")
 
     def _gripper_trajectory(self, target, arm_duration: float, header):
         fingers = self.model.gripper_joint_names
