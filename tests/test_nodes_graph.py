@@ -157,10 +157,14 @@ def test_a_new_instruction_preempts_the_moving_step(graph):
     g = graph
     assert g.drive(lambda: g.states()[-1][0].state == "busy", 30), g.logs()
     busy = g.states()[-1][0].step
+    # The arm stops short of the goal, so the motion is still running when the new instruction
+    # arrives however loaded the machine is (a short motion could otherwise finish first).
+    g.arm.hold = True
     n_traj = len(g.arm.received)
     # from this process, at once (a new `activevla say` takes longer to start than the motion lasts)
     g.tester.create_publisher(m.String, "/activevla/instruction", qos.LATCHED).publish(m.String(data=SECOND))
     assert g.drive(lambda: (busy, "preempted") in g.finished(), 20), g.logs()
+    g.arm.hold = False
     cancelled = [a for a in g.announcements() if a.state == "cancelled"]
     assert [a.stamp for a in cancelled] == [busy]
     halt = g.arm.received[n_traj]  # the next trajectory is the halt, "start now"

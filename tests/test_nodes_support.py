@@ -179,6 +179,7 @@ class FakeArm:
         self.qd = np.zeros_like(self.q)
         self.trajectory = None  # (t0 monotonic, times, positions, velocities)
         self.received = []
+        self.hold = False  # True: stay where it is (a robot that has not arrived yet), at rest
         self.pub = node.create_publisher(m.JointState, "/joint_states", qos.RELIABLE)
         node.create_subscription(m.JointTrajectory, topic, self._on_trajectory, qos.RELIABLE)
 
@@ -193,7 +194,9 @@ class FakeArm:
     def publish(self):
         from activevla_ros.conversions import make_header, to_joint_state
 
-        if self.trajectory is not None:
+        if self.hold:
+            self.qd = np.zeros_like(self.q)
+        elif self.trajectory is not None:
             t0, t, q, qd = self.trajectory
             now = time.monotonic() - t0
             self.q = np.array([np.interp(now, t, q[:, j]) for j in range(q.shape[1])])
