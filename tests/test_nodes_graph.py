@@ -155,7 +155,7 @@ def test_steps_carry_their_cloud_stamp_through_every_stage(graph):
 
 def test_a_new_instruction_preempts_the_moving_step(graph):
     g = graph
-    assert g.drive(lambda: g.states()[-1][0].state == "busy", 30), g.logs()
+    assert g.drive(lambda: g.states()[-1][0].state == "busy", 30), g.logs()  # (needs the module's first test)
     busy = g.states()[-1][0].step
     # The arm stops short of the goal, so the motion is still running when the new instruction
     # arrives however loaded the machine is (a short motion could otherwise finish first).
