@@ -263,8 +263,8 @@ def write_results(results: dict, out: str | Path, meta: dict | None = None) -> d
     return paths
 
 
-def read_records(path: str | Path) -> list[EpisodeRecord]:
-    """The episode records of a ``results.json`` (or of the folder holding one)."""
+def read_records(path: str | Path) -> tuple[list[EpisodeRecord], dict]:
+    """The episode records and the ``meta`` of a ``results.json`` (or of the folder holding one)."""
     path = Path(path)
     if path.is_dir():
         path = path / "results.json"
@@ -280,7 +280,7 @@ def read_records(path: str | Path) -> list[EpisodeRecord]:
         raise ValueError(f"results {path}: cannot read ({exc.strerror or exc})") from None
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"results {path}: not a results.json of `activevla eval` ({exc})") from None
-    return records
+    return records, data.get("meta") or {}
 
 
 def merge_results(paths: Sequence[str | Path], tasks: Sequence[str] | None = None) -> tuple[dict, dict]:
@@ -290,7 +290,9 @@ def merge_results(paths: Sequence[str | Path], tasks: Sequence[str] | None = Non
     checkpoints or robots."""
     records, metas, seen = [], [], {}
     for p in paths:
-        for r in read_records(p):
+        run, meta = read_records(p)
+        metas.append(meta)
+        for r in run:
             if tasks is not None and r.task not in tasks:
                 continue
             key = (r.variant, r.task, r.seed_index, r.episode)
@@ -299,8 +301,6 @@ def merge_results(paths: Sequence[str | Path], tasks: Sequence[str] | None = Non
                                  f"both {seen[key]} and {p}")
             seen[key] = p
             records.append(r)
-        d = Path(p) / "results.json" if Path(p).is_dir() else Path(p)
-        metas.append(json.loads(d.read_text()).get("meta") or {})
     for key in ("checkpoint", "robot"):
         values = {m.get(key) for m in metas if m.get(key) is not None}
         if len(values) > 1:

@@ -37,6 +37,7 @@ from safetensors.torch import load_file, save_file
 
 from .data import AugmentConfig, BatchDataset, DataConfig, EpisodeCache, EpisodeSet, load_episodes, split_episodes
 from .data.views import ViewBatch
+from .evaluate import Variant
 from .model import ActiveVLAModel, LossWeights, ModelConfig, action_losses, heatmap_loss, total_loss
 from .model.checkpoint import read_config
 from .policy import ActiveVLAPolicy, PolicyConfig, read_policy_config, write_policy_config
@@ -54,16 +55,14 @@ ABLATION_VARIANTS = ("fixed:3:1", "fixed:3:4", "active:3:1", "active:1:4", "acti
 
 
 def parse_variant(spec: str) -> dict:
-    """``"active:3:4"`` -> PolicyConfig overrides ``{views, num_views, zoom}``; ValueError if malformed."""
-    parts = str(spec).split(":")
+    """``"active:3:4"`` -> PolicyConfig overrides ``{views, num_views, zoom}`` (an evaluation
+    :class:`~activevla_core.evaluate.Variant`); ValueError if malformed."""
     try:
-        views, k, zoom = parts[0], int(parts[1]), float(parts[2])
-        if len(parts) != 3 or views not in ("fixed", "active") or k < 1 or zoom < 1:
-            raise ValueError
-    except (ValueError, IndexError):
+        views, k, zoom = str(spec).split(":")
+        return Variant(views, float(zoom), int(k)).overrides()
+    except ValueError:
         raise ValueError(f"ablation variant {spec!r}: expected 'fixed|active:K:zoom' with K >= 1 and "
                          f"zoom >= 1, e.g. 'active:3:4'") from None
-    return {"views": views, "num_views": k, "zoom": zoom}
 
 
 @dataclass(frozen=True)
