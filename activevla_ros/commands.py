@@ -113,10 +113,10 @@ def _bag(args: argparse.Namespace) -> int:
 def _calibration(args: argparse.Namespace) -> int:
     from activevla_ros.calibration import describe, load_calibration, main
 
-    cams = load_calibration(args.file)  # validate before starting a node: a clear message, nothing published
-    print(describe(cams))
     if args.check:
+        print(describe(load_calibration(args.file)))
         return 0
+    # the node validates the file (exit 2 with the reason) and logs the transforms it publishes
     return main(["calibration_publisher", "--ros-args", "-p", f"file:={args.file}"])
 
 
