@@ -153,6 +153,9 @@ def test_steps_carry_their_cloud_stamp_through_every_stage(graph):
     assert s2 > end_1  # the second step waited for a cloud newer than the first motion
 
 
+# Timing-sensitive on a loaded 2-core machine (about 1 run in 5 misses the preemption window): in the
+# slow selection (`make test-all`) so that CI's fast run stays deterministic; see the issue notes.
+@pytest.mark.slow
 def test_a_new_instruction_preempts_the_moving_step(graph):
     g = graph
     assert g.drive(lambda: g.states()[-1][0].state == "busy", 30), g.logs()  # (needs the module's first test)
