@@ -16,6 +16,7 @@ import importlib
 from .validate import positive_int, size_arg
 
 SIMULATORS = {"pybullet": "sim_bridge.evaluation"}
+AUG_YAW_DEG = 45.0
 
 
 def _model_config(args: argparse.Namespace, policy):
@@ -53,13 +54,15 @@ def _train(args: argparse.Namespace) -> int:
     model = _model_config(args, policy or PolicyConfig())
     if model is not None and policy is None:
         policy = PolicyConfig(image_size=model.image_size)
-    aug = AugmentConfig() if not args.no_augment else AugmentConfig(translation=(0, 0, 0), yaw_deg=0)
+    aug = AugmentConfig(yaw_deg=args.aug_yaw) if not args.no_augment \
+        else AugmentConfig(translation=(0, 0, 0), yaw_deg=0)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                          workers=args.workers, val_every=args.val_every, save_every=args.save_every,
                          val_fraction=args.val_fraction, augment=aug, device=args.device, threads=args.threads,
                          ablation_mix=args.ablation_mix)
     cache = EpisodeCache(None if args.no_cache else (args.cache or default_cache_dir()))
-    result = train(args.data, args.out, config, model, policy, cache=cache, progress=not args.no_progress)
+    result = train(args.data, args.out, config, model, policy, cache=cache, progress=not args.no_progress,
+                   init=args.init)
     val = result.metrics.get("validation") or {}
     summary = ", ".join(f"{k} {v:.3g}" for k, v in val.items() if k != "step")
     print(f"checkpoint {result.out} at step {result.step}" + (f"; validation: {summary}" if summary else ""))
@@ -111,6 +114,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train the policy on rosbag2 episodes (resumes an existing --out)")
     p.add_argument("--data", nargs="+", required=True, metavar="DIR", help="bag folders, or folders holding them")
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint folder (resumed if it holds a run)")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="start a new run from this checkpoint's weights and settings (fine-tuning)")
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=3e-4, help="peak AdamW learning rate (cosine decay)")
@@ -129,6 +134,10 @@ def register(subparsers) -> None:
     p.add_argument("--save-every", type=int, default=200)
     p.add_argument("--val-fraction", type=float, default=0.1, help="episodes held out per task")
     p.add_argument("--no-augment", action="store_true", help="no SE(3) augmentation")
+    p.add_argument("--aug-yaw", type=float, default=AUG_YAW_DEG, metavar="DEG",
+                   help="yaw augmentation range +-DEG about the workspace's vertical axis (default 45, RVT's). "
+                        "It turns the rotation labels with the scene: tasks whose tool yaw is fixed in the "
+                        "world rather than by an object's orientation learn a noisier yaw from a wide range")
     p.add_argument("--ablation-mix", type=float, default=0.0,
                    help="fraction of batches whose fine stage uses an eval ablation (fixed views, K 1..4, "
                         "zoom 1..8), so one checkpoint can be evaluated under every switch (default 0)")

@@ -44,7 +44,7 @@ from .fusion import RGBDFrame, fuse_rgbd
 from .model import ActiveVLAModel, ViewFrame
 from .pointcloud import PointCloud
 from .render import render
-from .rotation import logits_to_quaternion
+from .rotation import GRIPPER_SYMMETRIES, HOME_TOOL_QUATERNION, logits_to_quaternion, nearest_equivalent
 from .validate import as_array, as_bounds, in_bounds, positive_float, positive_int
 from .viewpoints import ViewSelection, ViewSelectionConfig, select_views
 from .zoom import covered_width, zoom
@@ -68,6 +68,12 @@ class PolicyConfig:
     fine_search_half: float = 0.08  # the fine translation is searched within this of p_f
     voxel_size: float | None = 0.004  # fusion of RGB-D frames (None: no downsampling)
     fine_point_radius: float = 0.003  # world-space splat radius of the fine renders (no holes)
+    # A parallel-jaw gripper is the same after a half turn about its approach axis: "half_turn"
+    # trains against the nearer of the two labels and executes the equivalent nearer
+    # ``home_quaternion`` (the tool pose at the middle of the wrist's range, base frame, x y z w);
+    # "none" for a gripper without that symmetry (rotation.py, "gripper symmetry").
+    gripper_symmetry: str = "half_turn"
+    home_quaternion: tuple = HOME_TOOL_QUATERNION
 
     def __post_init__(self):
         object.__setattr__(self, "bounds", tuple(map(tuple, as_bounds(self.bounds).tolist())))
@@ -83,6 +89,12 @@ class PolicyConfig:
             positive_float(name, getattr(self, name))
         if self.voxel_size is not None:
             positive_float("voxel_size", self.voxel_size)
+        if self.gripper_symmetry not in GRIPPER_SYMMETRIES:
+            raise ValueError(f"gripper_symmetry: expected one of {GRIPPER_SYMMETRIES}, got {self.gripper_symmetry!r}")
+        home = as_array("home_quaternion", self.home_quaternion, shape=(4,))
+        if not 0.5 < np.linalg.norm(home) < 2.0:
+            raise ValueError(f"home_quaternion: expected a unit quaternion (x, y, z, w), got {self.home_quaternion!r}")
+        object.__setattr__(self, "home_quaternion", tuple(float(v) for v in home / np.linalg.norm(home)))
         # The selected cameras render at the policy's image size and look inside the workspace.
         sel = replace(self.selection, k=self.num_views, width=self.image_size, height=self.image_size,
                       bounds=self.bounds)
@@ -225,6 +237,7 @@ def infer_action(model: ActiveVLAModel, views: torch.Tensor, cameras: Sequence[C
     position, score = backproject(probs, list(cameras), np.stack([lo, hi]), config.fine_resolution)
     a = out.actions
     quaternion = logits_to_quaternion(a.rot_logits[0].cpu().numpy(), model.config.rotation_bins)
+    quaternion = nearest_equivalent(quaternion, config.home_quaternion, config.gripper_symmetry)
     gripper = torch.softmax(a.gripper_logits[0], -1).cpu().numpy()
     collision = torch.softmax(a.collision_logits[0], -1).cpu().numpy()
     action = Action(position=position, quaternion=np.asarray(quaternion, dtype=np.float64),

@@ -115,3 +115,51 @@ def logits_to_bins(logits, num_bins: int = NUM_BINS) -> np.ndarray:
 def logits_to_quaternion(logits, num_bins: int = NUM_BINS) -> np.ndarray:
     """Rotation logits (..., 3, num_bins) or (..., 3 * num_bins) -> quaternions (..., 4) (x, y, z, w)."""
     return bins_to_quaternion(logits_to_bins(logits, num_bins), num_bins)
+
+
+# ----------------------------------------------------------------------- gripper symmetry
+# A parallel-jaw gripper (the Panda hand, the Kinova 2-finger) grasps the same way after a half turn
+# about its approach axis (the TCP's z): the rotations R and R Rz(180 deg) are the same action. A
+# demonstrator has to pick one of the two, so a scene turned by a few degrees can carry a label half a
+# turn away; a classifier over Euler bins then splits its probability between the two. Training
+# scores a prediction against the nearer of the two (``rotation_loss(..., alt_bins=)``), and the
+# policy executes the one nearer a reference orientation (the robot's home tool pose), which keeps
+# the wrist near the middle of its range as the demonstrator does.
+GRIPPER_SYMMETRIES = ("half_turn", "none")
+HOME_TOOL_QUATERNION = (1.0, 0.0, 0.0, 0.0)  # tool z down, x along the base's x (Panda's ready pose)
+
+
+def half_turn(q) -> np.ndarray:
+    """Quaternions (..., 4) turned by 180 degrees about their own z axis (the gripper's approach)."""
+    q = _as_quaternions(q)
+    out = (Rotation.from_quat(q.reshape(-1, 4)) * Rotation.from_euler("z", 180.0, degrees=True)).as_quat()
+    return out.reshape(q.shape)
+
+
+def rotation_angle_deg(a, b, symmetry: str = "none") -> np.ndarray:
+    """Geodesic angle (...,) in degrees between quaternions ``a`` and ``b`` (..., 4); with
+    ``symmetry="half_turn"`` the smaller of the angles to ``b`` and to ``half_turn(b)``."""
+    _check_symmetry(symmetry)
+    a, b = _as_quaternions(a), _as_quaternions(b)
+    ra = Rotation.from_quat(a.reshape(-1, 4))
+    ang = (ra.inv() * Rotation.from_quat(b.reshape(-1, 4))).magnitude()
+    if symmetry == "half_turn":
+        ang = np.minimum(ang, (ra.inv() * Rotation.from_quat(half_turn(b).reshape(-1, 4))).magnitude())
+    return np.degrees(ang).reshape(a.shape[:-1])
+
+
+def nearest_equivalent(q, reference=HOME_TOOL_QUATERNION, symmetry: str = "half_turn") -> np.ndarray:
+    """Of ``q`` (..., 4) and its half turn, the one nearer ``reference`` (4,); ``q`` if no symmetry."""
+    _check_symmetry(symmetry)
+    q = _as_quaternions(q)
+    if symmetry == "none":
+        return q
+    ref = np.broadcast_to(_as_quaternions(reference), q.shape)
+    turned = half_turn(q)
+    keep = rotation_angle_deg(q, ref) <= rotation_angle_deg(turned, ref)
+    return np.where(keep[..., None], q, turned)
+
+
+def _check_symmetry(symmetry: str) -> None:
+    if symmetry not in GRIPPER_SYMMETRIES:
+        raise ValueError(f"gripper symmetry: expected one of {GRIPPER_SYMMETRIES}, got {symmetry!r}")

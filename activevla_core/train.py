@@ -9,8 +9,9 @@ after a linear warm-up, gradient clipping at 1.0.
 
 Validation (every ``val_every`` steps, on held-out episodes, without augmentation) runs the full
 :meth:`ActiveVLAPolicy.step` on each sample's cloud: the translation error (mm) of the action and of
-the coarse critical point, rotation accuracy (all three Euler bins right) and per-bin accuracy,
-gripper and collision accuracy; ``centre_error_mm`` (always answering the workspace centre) is the
+the coarse critical point, rotation accuracy (all three Euler bins right) and per-bin accuracy, the
+median rotation error in degrees (a symmetric gripper's half turn counts as the same grasp), gripper
+and collision accuracy; ``centre_error_mm`` (always answering the workspace centre) is the
 chance level to compare with.
 
 A checkpoint is a folder: ``config.json`` + ``model.safetensors`` + ``metrics.json`` (the model's),
@@ -41,7 +42,7 @@ from .evaluate import Variant
 from .model import ActiveVLAModel, LossWeights, ModelConfig, action_losses, heatmap_loss, total_loss
 from .model.checkpoint import read_config
 from .policy import ActiveVLAPolicy, PolicyConfig, read_policy_config, write_policy_config
-from .rotation import quaternion_to_bins
+from .rotation import half_turn, quaternion_to_bins, rotation_angle_deg
 from .validate import positive_float, positive_int
 
 STATE_FILE = "train_state.json"
@@ -150,7 +151,7 @@ def training_losses(model: ActiveVLAModel, batch: ViewBatch, config: TrainConfig
              "heatmap_fine": heatmap_loss(fine.heatmap_logits, batch.fine_uv, config.heatmap_sigma,
                                           in_view=batch.fine_visible)}
     terms.update(action_losses(fine.actions, batch.rot_bins, batch.gripper_open, batch.avoid_collision,
-                               config.label_smoothing))
+                               config.label_smoothing, batch.alt_rot_bins))
     return terms
 
 
@@ -163,7 +164,7 @@ def validate(model: ActiveVLAModel, policy_config: PolicyConfig, samples, limit:
     was_training = model.training
     policy = ActiveVLAPolicy(model, policy_config)
     centre = policy_config.bounds_array.mean(axis=0)
-    err, coarse_err, centre_err, rot_all, rot_bins, grip, coll = [], [], [], [], [], [], []
+    err, coarse_err, centre_err, rot_all, rot_bins, rot_deg, grip, coll = [], [], [], [], [], [], [], []
     failed = 0
     try:
         for s in samples:
@@ -176,11 +177,17 @@ def validate(model: ActiveVLAModel, policy_config: PolicyConfig, samples, limit:
             err.append(np.linalg.norm(action.position - p))
             coarse_err.append(np.linalg.norm(trace.coarse.critical_point - p))
             centre_err.append(np.linalg.norm(centre - p))
-            bins = model.config.rotation_bins
-            want = quaternion_to_bins(np.asarray(s.quaternion, float), bins)
+            bins, sym = model.config.rotation_bins, policy_config.gripper_symmetry
+            q = np.asarray(s.quaternion, float)
             got = quaternion_to_bins(action.quaternion, bins)
-            rot_all.append(bool((want == got).all()))
-            rot_bins.append(float((want == got).mean()))
+            # With a symmetric gripper either equivalent label is right: score against the nearer.
+            wants = [quaternion_to_bins(q, bins)]
+            if sym == "half_turn":
+                wants.append(quaternion_to_bins(half_turn(q), bins))
+            match = max((w == got).mean() for w in wants)
+            rot_all.append(bool(match == 1.0))
+            rot_bins.append(float(match))
+            rot_deg.append(float(rotation_angle_deg(action.quaternion, q, sym)))
             grip.append(action.gripper_open == s.gripper_open)
             coll.append(action.avoid_collision == s.avoid_collision)
     finally:
@@ -192,6 +199,7 @@ def validate(model: ActiveVLAModel, policy_config: PolicyConfig, samples, limit:
             "translation_error_median_mm": float(np.median(err) * mm),
             "coarse_error_mm": float(np.mean(coarse_err) * mm), "centre_error_mm": float(np.mean(centre_err) * mm),
             "rotation_accuracy": float(np.mean(rot_all)), "rotation_bin_accuracy": float(np.mean(rot_bins)),
+            "rotation_error_median_deg": float(np.median(rot_deg)),
             "gripper_accuracy": float(np.mean(grip)), "collision_accuracy": float(np.mean(coll))}
 
 
@@ -259,6 +267,28 @@ def load_state(out: Path, model_config: ModelConfig | None, policy_config: Polic
     return model, stored_policy, state, opt
 
 
+def _init_from(init: Path, model_config: ModelConfig | None, policy_config: PolicyConfig | None,
+               device: str) -> tuple[ActiveVLAModel, PolicyConfig, dict]:
+    """Model and perception settings of the checkpoint ``init`` to fine-tune; ValueError on mismatch."""
+    if not (init / "config.json").is_file():
+        raise ValueError(f"--init: {init} is not a checkpoint folder (no config.json)")
+    stored = read_config(init)
+    if model_config is not None and stored != model_config:
+        raise ValueError(f"--init {init}: its model differs from the requested one ("
+                         + "; ".join(_config_diff(stored, model_config)) + "); fine-tune without model options")
+    model = ActiveVLAModel.from_pretrained(init, device)  # strict, digests checked
+    policy_config = policy_config or read_policy_config(init, stored)
+    if tuple(map(tuple, policy_config.bounds)) != stored.workspace_bounds \
+            or policy_config.image_size != stored.image_size:
+        raise ValueError(f"--init {init}: the policy settings disagree with its model on the workspace bounds "
+                         "or the image size")
+    try:
+        step = json.loads((init / "metrics.json").read_text()).get("step")
+    except (OSError, json.JSONDecodeError):
+        step = None
+    return model, policy_config, {"checkpoint": str(init), "step": step}
+
+
 def _load_optimizer(optimizer: torch.optim.Optimizer, state: dict, tensors: dict[str, torch.Tensor]) -> None:
     per_param: dict[int, dict[str, torch.Tensor]] = {}
     for key, v in tensors.items():
@@ -285,8 +315,14 @@ class TrainResult:
 def train(data: Sequence[str | Path], out: str | Path, config: TrainConfig | None = None,
           model_config: ModelConfig | None = None, policy_config: PolicyConfig | None = None,
           data_config: DataConfig | None = None, cache: EpisodeCache | None = None, progress: bool = True,
-          log: Callable[[str], None] = print, stop_at: int | None = None) -> TrainResult:
+          log: Callable[[str], None] = print, stop_at: int | None = None,
+          init: str | Path | None = None) -> TrainResult:
     """Train (or resume) into the checkpoint folder ``out``; returns the final step and metrics.
+
+    ``init``: a checkpoint folder whose weights, model config and (unless ``policy_config`` is given)
+    perception settings start a new run (fine-tuning, e.g. the shipped checkpoint on your robot's
+    demonstrations): fresh AdamW moments and schedule from step 0. A model config that differs from
+    the checkpoint's is refused. Ignored when ``out`` already holds a run to resume.
 
     ``model_config`` / ``policy_config`` None: the stored ones when resuming, else the defaults
     (``ModelConfig`` with the policy's workspace and image size). ``stop_at``: end this session after
@@ -298,13 +334,13 @@ def train(data: Sequence[str | Path], out: str | Path, config: TrainConfig | Non
         torch.set_num_threads(config.threads)
     try:
         return _train(data, Path(out), config, model_config, policy_config, data_config, cache, progress, log,
-                      stop_at)
+                      stop_at, init)
     finally:
         torch.set_num_threads(threads)
 
 
 def _train(data, out: Path, config: TrainConfig, model_config, policy_config, data_config, cache, progress,
-           log, stop_at) -> TrainResult:
+           log, stop_at, init=None) -> TrainResult:
     resuming = (out / STATE_FILE).is_file()
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out: {out} exists and is not a folder")
@@ -318,7 +354,11 @@ def _train(data, out: Path, config: TrainConfig, model_config, policy_config, da
     if resuming:
         model, policy_config, state, opt_tensors = load_state(out, model_config, policy_config, config.device)
         start = int(state["step"])
-        log(f"resuming {out} at step {start}")
+        log(f"resuming {out} at step {start}" + (f" (--init {init} is used only by a new run)" if init else ""))
+    elif init is not None:
+        model, policy_config, init_info = _init_from(Path(init), model_config, policy_config, config.device)
+        state, opt_tensors, start = {}, None, 0
+        log(f"starting from {init} (step {init_info['step']}) for a new run of {config.steps} steps")
     else:
         policy_config = policy_config or PolicyConfig(
             bounds=model_config.workspace_bounds if model_config else PolicyConfig().bounds,
@@ -336,7 +376,10 @@ def _train(data, out: Path, config: TrainConfig, model_config, policy_config, da
     train_set, val_set = EpisodeSet(train_eps), EpisodeSet(val_eps)
     log(f"{len(train_set)} training samples from {len(train_eps)} episodes, {len(val_set)} validation "
         f"samples from {len(val_eps)} episodes; tasks {train_set.tasks}")
+    if init is not None and not resuming:
+        state["init"] = init_info
     extra = {"train_config": config.to_dict(), "data_config": data_config.to_dict(),
+             **({"init": state["init"]} if state.get("init") else {}),
              "data": {"tasks": train_set.tasks, "train_episodes": train_set.describe(),
                       "val_episodes": val_set.describe(), "rig": _rig_info(episodes)}}
 

@@ -96,3 +96,27 @@ def test_loss_inputs_are_checked():
         gaussian_heatmap_target(torch.zeros(1, 1, 2), 4, 4, sigma=0.0)
     with pytest.raises(ValueError, match=r"\(B, V, 2\)"):
         heatmap_loss(torch.zeros(1, 2, 4, 4), torch.zeros(1, 3, 2))
+
+
+def test_symmetric_rotation_loss_scores_each_sample_against_the_nearer_label():
+    # Sample 0 puts its mass on the alternative label, sample 1 on the first: each pays only the
+    # cross-entropy of the label it matches, by hand: a logit of 10 on one bin of 72.
+    logits = torch.zeros(2, 3, 72)
+    first = torch.tensor([[0, 36, 20], [0, 36, 50]])
+    alt = torch.tensor([[0, 36, 56], [0, 36, 14]])
+    logits[0, torch.arange(3), alt[0]] = 10.0
+    logits[1, torch.arange(3), first[1]] = 10.0
+    hit = -math.log(math.exp(10.0) / (math.exp(10.0) + 71.0))
+    miss_yaw = -math.log(1.0 / (math.exp(10.0) + 71.0))
+    assert rotation_loss(logits, first, alt_bins=alt).item() == pytest.approx(hit, rel=1e-4)
+    # Without the alternative sample 0's yaw is a miss: (2 hits + 1 miss) / 3 for it.
+    plain = rotation_loss(logits, first).item()
+    assert plain == pytest.approx(((2 * hit + miss_yaw) / 3 + hit) / 2, rel=1e-4)
+    # alt equal to the label is the plain loss, and the gradient reaches the logits
+    logits.requires_grad_(True)
+    same = rotation_loss(logits, first, alt_bins=first)
+    assert same.item() == pytest.approx(plain, rel=1e-6)
+    same.backward()
+    assert logits.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="bin indices"):
+        rotation_loss(logits, first, alt_bins=torch.tensor([[0, 72, 1], [0, 0, 0]]))

@@ -116,3 +116,29 @@ def test_bad_input_is_named(fn, arg, match):
 def test_bad_bin_count():
     with pytest.raises(ValueError, match="num_bins"):
         quaternion_to_bins([0, 0, 0, 1], num_bins=0)
+
+
+def test_half_turn_is_the_same_parallel_grasp_and_the_policy_keeps_the_one_near_home():
+    from activevla_core.rotation import half_turn, nearest_equivalent, rotation_angle_deg
+
+    down = Rotation.from_quat([1.0, 0.0, 0.0, 0.0])  # tool z down (the home pose)
+    for yaw in (-170.0, -100.0, -30.0, 0.0, 60.0, 100.0, 179.0):
+        q = (Rotation.from_euler("z", yaw, degrees=True) * down).as_quat()
+        t = half_turn(q)
+        # the same tool z axis, the fingers' axis reversed: the same grasp of a two-finger gripper
+        assert np.allclose(Rotation.from_quat(t).as_matrix()[:, 2], [0, 0, -1], atol=1e-9)
+        assert np.allclose(Rotation.from_quat(t).as_matrix()[:, 1], -Rotation.from_quat(q).as_matrix()[:, 1])
+        assert rotation_angle_deg(q, t) == pytest.approx(180.0)
+        assert rotation_angle_deg(q, t, "half_turn") == pytest.approx(0.0, abs=1e-6)
+        # the top-down yaw is folded into [-90, 90] (the demonstrator's rule, sim_bridge.tasks.base)
+        kept = nearest_equivalent(q)
+        folded = (yaw + 90.0) % 180.0 - 90.0
+        want = (Rotation.from_euler("z", folded, degrees=True) * down).as_quat()
+        assert rotation_angle_deg(kept, want) == pytest.approx(0.0, abs=1e-6)
+        assert np.array_equal(nearest_equivalent(q, symmetry="none"), q / np.linalg.norm(q))
+    # batched
+    qs = np.stack([(Rotation.from_euler("z", y, degrees=True) * down).as_quat() for y in (120.0, 10.0)])
+    assert nearest_equivalent(qs).shape == (2, 4)
+    assert rotation_angle_deg(qs, qs).tolist() == pytest.approx([0.0, 0.0], abs=1e-6)
+    with pytest.raises(ValueError, match="gripper symmetry"):
+        nearest_equivalent(qs, symmetry="quarter")

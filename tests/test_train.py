@@ -104,3 +104,28 @@ def test_train_config_rejects_bad_values():
                     (dict(label_smoothing=2.0), "label_smoothing")):
         with pytest.raises(ValueError, match=msg):
             TrainConfig(**kw)
+
+
+def test_init_starts_a_new_run_from_a_checkpoint(demos, tmp_path):
+    cache = EpisodeCache(tmp_path / "cache")
+    base = _small_run(demos, tmp_path / "base", 2, cache)
+    bags = sorted(p for p in demos.iterdir() if p.is_dir())
+    config = TrainConfig(steps=1, batch_size=2, lr=1e-9, warmup_steps=0, val_every=1000, save_every=1000,
+                         val_fraction=0.0, seed=3, threads=1)
+    logs = []
+    tuned = train(bags, tmp_path / "tuned", config, cache=cache, progress=False, log=logs.append,
+                  init=base.out)
+    assert tuned.step == 1 and any("starting from" in m for m in logs)
+    # a new run (its own step count and schedule) from the checkpoint's weights: with a vanishing lr
+    # the weights stay where the checkpoint left them, not at a fresh initialisation
+    a = load_file(str(base.out / "model.safetensors"))
+    b = load_file(str(tmp_path / "tuned" / "model.safetensors"))
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    state = json.loads((tmp_path / "tuned" / "train_state.json").read_text())
+    assert state["init"] == {"checkpoint": str(base.out), "step": 2}
+    assert json.loads((tmp_path / "tuned" / "policy.json").read_text())["image_size"] == 32
+    with pytest.raises(ValueError, match=r"--init .*model differs.*width: checkpoint 32, requested 48"):
+        train(bags, tmp_path / "other", config, ModelConfig(**dict(SMALL, width=48)), cache=cache,
+              progress=False, init=base.out)
+    with pytest.raises(ValueError, match="not a checkpoint folder"):
+        train(bags, tmp_path / "other", config, cache=cache, progress=False, init=tmp_path / "nothing")

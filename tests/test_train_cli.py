@@ -37,6 +37,7 @@ def test_defaults_are_the_documented_ones():
     a = parser().parse_args(["train", "--data", "d1", "d2", "--out", "ck"])
     assert a.data == ["d1", "d2"] and (a.steps, a.batch_size, a.lr, a.seed, a.workers) == (2000, 8, 3e-4, 0, 0)
     assert a.views is None and a.zoom is None and a.num_views is None  # resume keeps the stored settings
+    assert a.init is None and a.aug_yaw == 45.0  # RVT's yaw range
     e = parser().parse_args(["eval", "--checkpoint", "ck", "--tasks", "a,b"])
     assert (e.episodes, e.seeds, e.max_steps, e.sim) == (25, 3, 25, "pybullet")
     with pytest.raises(SystemExit):
@@ -55,6 +56,15 @@ def test_train_resume_and_refusal(demos, tmp_path, capsys):
     assert "at step 3" in capsys.readouterr().out
     with pytest.raises(ValueError, match="width"):
         run([*common, "--steps", "4", *TINY[:-4], "--width", "48"])
+    # --init: a new run from that checkpoint, its model and perception settings, with its own yaw range
+    tuned = tmp_path / "tuned"
+    assert run([*common[:4], "--out", str(tuned), *common[6:], "--steps", "1", "--threads", "1",
+                "--init", str(ck), "--aug-yaw", "10"]) == 0
+    assert f"checkpoint {tuned} at step 1" in capsys.readouterr().out
+    state = json.loads((tuned / "train_state.json").read_text())
+    assert state["init"]["checkpoint"] == str(ck) and state["init"]["step"] == 3
+    assert state["train_config"]["augment"]["yaw_deg"] == 10.0
+    assert json.loads((tuned / "policy.json").read_text())["views"] == "fixed"
 
 
 def test_eval_command_writes_the_results(demos, tmp_path, capsys):

@@ -8,7 +8,9 @@
   normalised with ``view_frame(cams, p_noisy, cfg)``, as :meth:`ActiveVLAPolicy.step` does; the
   heatmap target and the teacher-forced ``peak_uv`` are the projections of the true position.
   ``views="fixed"`` / ``"active"``, ``num_views`` and ``zoom`` come from the :class:`PolicyConfig`.
-- labels: rotation bins (:func:`~activevla_core.rotation.quaternion_to_bins`), gripper, collision.
+- labels: rotation bins (:func:`~activevla_core.rotation.quaternion_to_bins`), and with the policy's
+  ``gripper_symmetry="half_turn"`` the bins of the equivalent half-turned grasp (``alt_rot_bins``;
+  equal to ``rot_bins`` without symmetry), gripper, collision.
 
 Active selection may find fewer than K visible candidates around a point; the sample then repeats
 its best view to K, so a batch stacks (a duplicated view adds no information but changes no label).
@@ -25,7 +27,7 @@ from ..cameras import workspace_cameras
 from ..model import ViewFrame
 from ..policy import PolicyConfig, fine_cameras, plan_views, render_views, view_frame
 from ..render import render
-from ..rotation import quaternion_to_bins
+from ..rotation import half_turn, quaternion_to_bins
 from .episode import Sample
 
 NOISE_TRIES = 4
@@ -45,6 +47,7 @@ class SampleViews:
     critical_point: np.ndarray  # (3,) p_noisy
     position: np.ndarray  # (3,)
     rot_bins: torch.Tensor  # (3,) int64
+    alt_rot_bins: torch.Tensor  # (3,) int64: the half-turned grasp's bins (rot_bins if no symmetry)
     gripper_open: bool
     avoid_collision: bool
     instruction: str
@@ -61,6 +64,7 @@ class ViewBatch:
     fine_visible: torch.Tensor  # (B, K)
     fine_frame: ViewFrame
     rot_bins: torch.Tensor  # (B, 3)
+    alt_rot_bins: torch.Tensor  # (B, 3)
     gripper_open: torch.Tensor  # (B,) bool
     avoid_collision: torch.Tensor  # (B,) bool
     instructions: list[str]
@@ -118,13 +122,16 @@ def sample_views(sample: Sample, config: PolicyConfig, rng: np.random.Generator,
     fine = render_views(sample.cloud, cams, config)
     frame = view_frame(cams, p_noisy, config)
     fine_uv, visible = project_target(cams, sample.position)
-    bins = quaternion_to_bins(np.asarray(sample.quaternion, float), rotation_bins)
+    q = np.asarray(sample.quaternion, float)
+    bins = quaternion_to_bins(q, rotation_bins)
+    alt = quaternion_to_bins(half_turn(q), rotation_bins) if config.gripper_symmetry == "half_turn" else bins
     return SampleViews(coarse_views=coarse, coarse_uv=torch.as_tensor(coarse_uv, dtype=torch.float32),
                        fine_views=fine, fine_uv=torch.as_tensor(fine_uv, dtype=torch.float32),
                        fine_visible=torch.as_tensor(visible), fine_center=frame.center[0],
                        fine_scale=frame.scale[0], critical_point=p_noisy,
                        position=np.asarray(sample.position, float),
-                       rot_bins=torch.as_tensor(bins, dtype=torch.long), gripper_open=bool(sample.gripper_open),
+                       rot_bins=torch.as_tensor(bins, dtype=torch.long),
+                       alt_rot_bins=torch.as_tensor(alt, dtype=torch.long), gripper_open=bool(sample.gripper_open),
                        avoid_collision=bool(sample.avoid_collision), instruction=sample.instruction)
 
 
@@ -143,6 +150,7 @@ def collate_views(items: list[SampleViews]) -> ViewBatch:
         fine_frame=ViewFrame(torch.stack([it.fine_center for it in items]),
                              torch.stack([it.fine_scale for it in items])),
         rot_bins=torch.stack([it.rot_bins for it in items]),
+        alt_rot_bins=torch.stack([it.alt_rot_bins for it in items]),
         gripper_open=torch.tensor([it.gripper_open for it in items]),
         avoid_collision=torch.tensor([it.avoid_collision for it in items]),
         instructions=[it.instruction for it in items])

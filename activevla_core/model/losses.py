@@ -68,18 +68,30 @@ def heatmap_loss(logits: torch.Tensor, uv: torch.Tensor, sigma: float = 2.0,
     return (ce * w).sum() / w.sum().clamp_min(1.0)
 
 
-def rotation_loss(rot_logits: torch.Tensor, rot_bins: torch.Tensor,
-                  label_smoothing: float = 0.0) -> torch.Tensor:
-    """Cross-entropy per Euler angle, averaged: rot_logits (B, 3, bins), rot_bins (B, 3) long."""
+def rotation_loss(rot_logits: torch.Tensor, rot_bins: torch.Tensor, label_smoothing: float = 0.0,
+                  alt_bins: torch.Tensor | None = None) -> torch.Tensor:
+    """Cross-entropy per Euler angle, averaged: rot_logits (B, 3, bins), rot_bins (B, 3) long.
+
+    ``alt_bins`` (B, 3): an equivalent label per sample (the gripper's half turn,
+    :func:`~activevla_core.rotation.half_turn`); each sample then scores against the nearer of the two
+    (the smaller of its two mean cross-entropies), so the head is not taught to split its probability
+    between two rotations that are the same grasp.
+    """
     B, three, bins = rot_logits.shape
-    if three != 3 or rot_bins.shape != (B, 3):
-        raise ValueError(f"rotation loss: logits (B, 3, bins) and bins (B, 3) expected, got "
-                         f"{tuple(rot_logits.shape)} and {tuple(rot_bins.shape)}")
-    rot_bins = rot_bins.long().to(rot_logits.device)
-    if bool(((rot_bins < 0) | (rot_bins >= bins)).any()):
-        raise ValueError(f"rotation loss: bin indices must lie in [0, {bins})")
-    return F.cross_entropy(rot_logits.reshape(B * 3, bins), rot_bins.reshape(B * 3),
-                           label_smoothing=label_smoothing)
+    labels = [rot_bins] if alt_bins is None else [rot_bins, alt_bins]
+    per_sample = []
+    for lab in labels:
+        if three != 3 or lab.shape != (B, 3):
+            raise ValueError(f"rotation loss: logits (B, 3, bins) and bins (B, 3) expected, got "
+                             f"{tuple(rot_logits.shape)} and {tuple(lab.shape)}")
+        lab = lab.long().to(rot_logits.device)
+        if bool(((lab < 0) | (lab >= bins)).any()):
+            raise ValueError(f"rotation loss: bin indices must lie in [0, {bins})")
+        ce = F.cross_entropy(rot_logits.reshape(B * 3, bins), lab.reshape(B * 3),
+                             label_smoothing=label_smoothing, reduction="none")
+        per_sample.append(ce.view(B, 3).mean(dim=1))
+    best = per_sample[0] if len(per_sample) == 1 else torch.minimum(*per_sample)
+    return best.mean()
 
 
 def binary_class_loss(name: str, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
@@ -102,12 +114,14 @@ class LossWeights:
 
 
 def action_losses(actions: ActionOutput, rot_bins: torch.Tensor, gripper_open: torch.Tensor,
-                  avoid_collision: torch.Tensor, label_smoothing: float = 0.0) -> dict[str, torch.Tensor]:
+                  avoid_collision: torch.Tensor, label_smoothing: float = 0.0,
+                  alt_rot_bins: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """The three action terms: {'rotation', 'gripper', 'collision'} scalars.
 
-    rot_bins (B, 3) long (DESIGN.md §5 bins); gripper_open (B,) and avoid_collision (B,) bool.
+    rot_bins (B, 3) long (DESIGN.md §5 bins); gripper_open (B,) and avoid_collision (B,) bool;
+    alt_rot_bins (B, 3): the equivalent rotation labels of a symmetric gripper (see rotation_loss).
     """
-    return {"rotation": rotation_loss(actions.rot_logits, rot_bins, label_smoothing),
+    return {"rotation": rotation_loss(actions.rot_logits, rot_bins, label_smoothing, alt_rot_bins),
             "gripper": binary_class_loss("gripper", actions.gripper_logits, gripper_open),
             "collision": binary_class_loss("collision", actions.collision_logits, avoid_collision)}
 
