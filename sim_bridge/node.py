@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -39,49 +39,47 @@ from activevla_ros.conversions import (
     to_joint_state,
     transform_from_matrix,
 )
-from activevla_ros.nodes.common import ReportingNode
+from activevla_ros.nodes.common import ReportingNode, param
+from activevla_ros.nodes.graph import SIM_BRIDGE, WORLD_FRAME, Endpoint
 from activevla_ros.runtime import (
     StaticTransformBroadcaster,
     TransformBroadcaster,
-    qos,
+    get_message,
     run_node,
     time_to_ns,
 )
 
 from .config import ALL_CAMERAS, ROBOTS, RecordingConfig, RigConfig, SimConfig
 from .episode import SETTLE_S, load_robot
-from .recorder import camera_topics, seconds_to_ns
+from .recorder import seconds_to_ns
 from .rig import CameraRig, frame_id
 from .tasks import make_task
 from .world import SimWorld
 
-WORLD_FRAME = "world"
-ARM_TOPIC = "/arm_controller/joint_trajectory"
-GRIPPER_TOPIC = "/gripper_controller/joint_trajectory"
-RESET_TOPIC = "/sim/reset"
-SUCCESS_TOPIC = "/sim/success"
-INSTRUCTION_TOPIC = "/sim/task_instruction"
+# Topic names, message types and QoS come from activevla_ros.nodes.graph.SIM_BRIDGE, the table
+# msgs_docs is generated from, so the node and its reference cannot drift apart.
+ENDPOINTS: dict[str, Endpoint] = {e.key: e for e in SIM_BRIDGE}
 
 
 @dataclass(frozen=True)
 class SimNodeParams:
     """Parameters of the sim_bridge node (one ROS parameter per field)."""
 
-    task: str = "press_button"
-    robot: str = "panda"
-    seed: int = 0
-    variation: int = -1  # -1: drawn from the seed
-    width: int = 128
-    height: int = 128
-    cameras: list = field(default_factory=lambda: list(ALL_CAMERAS))
-    camera_hz: float = 5.0
-    joint_state_hz: float = 50.0
-    real_time_factor: float = 1.0  # sim seconds per wall second; 0 = free-running (as fast as it goes)
-    depth_noise: bool = True  # False: exact depth (no noise, holes or range limits)
-    renderer: str = "tiny"
+    task: str = param("press_button", "task of the first scene (later ones: /sim/reset)")
+    robot: str = param("panda", "simulated arm: " + " or ".join(ROBOTS))
+    seed: int = param(0, "seed of the first scene (its randomisation and sensor noise)")
+    variation: int = param(-1, "task variation of the first scene (-1: drawn from the seed)")
+    width: int = param(128, "camera image width, pixels")
+    height: int = param(128, "camera image height, pixels")
+    cameras: list = param(list(ALL_CAMERAS), "cameras to simulate and publish (static rig and wrist)")
+    camera_hz: float = param(5.0, "camera sets per sim second")
+    joint_state_hz: float = param(50.0, "/joint_states, /tf and /clock per sim second")
+    real_time_factor: float = param(1.0, "sim seconds per wall second; 0 = free-running (as fast as it goes)")
+    depth_noise: bool = param(True, "D455-like depth noise, holes and range limits (false: exact depth)")
+    renderer: str = param("tiny", "pybullet camera renderer: tiny (TinyRenderer, CPU), egl (GPU plugin), auto")
     # A t=0 point may differ this much from the arm: a halt planned from a joint state a few tens of
     # milliseconds old, while moving, starts that far from where the arm is by then.
-    start_tolerance_rad: float = 0.15
+    start_tolerance_rad: float = param(0.15, "rad a trajectory's t=0 point may differ from the measured arm")
 
     def __post_init__(self):
         if self.robot not in ROBOTS:
@@ -215,31 +213,46 @@ class SimBridge(ReportingNode):
         self.model = load_robot(p.robot)
         self.pubs: dict[str, dict[str, object]] = {}
         for cam in self.config.rig.cameras:
-            t = camera_topics(cam)
-            self.pubs[cam] = {"color": self.create_publisher(m.Image, t["color"], qos.RELIABLE.with_depth(2)),
-                              "depth": self.create_publisher(m.Image, t["depth"], qos.RELIABLE.with_depth(2)),
-                              "info": self.create_publisher(m.CameraInfo, t["info"], qos.RELIABLE.with_depth(2))}
-        self.joint_pub = self.create_publisher(m.JointState, "/joint_states", qos.RELIABLE)
-        self.clock_pub = self.create_publisher(m.Clock, "/clock", qos.CLOCK)
-        self.success_pub = self.create_publisher(m.Bool, SUCCESS_TOPIC, qos.LATCHED)
-        self.instruction_pub = self.create_publisher(m.String, INSTRUCTION_TOPIC, qos.LATCHED)
+            self.pubs[cam] = {"color": self.publisher("color_image", camera=cam),
+                              "depth": self.publisher("depth_image", camera=cam),
+                              "info": self.publisher("camera_info", camera=cam)}
+        self.joint_pub = self.publisher("joint_states")
+        self.clock_pub = self.publisher("clock")
+        self.success_pub = self.publisher("success")
+        self.instruction_pub = self.publisher("task_instruction")
         self.tf = TransformBroadcaster(self)
         self.tf_static = StaticTransformBroadcaster(self)
         self.world: SimWorld | None = None
         self.time_base_s = 0.0  # sim time of the previous worlds, so /clock never goes back
         self.reset(ResetRequest(p.task, p.seed, None if p.variation < 0 else p.variation))
-        self.create_subscription(m.JointTrajectory, ARM_TOPIC, self.guarded(self.on_arm, ARM_TOPIC), qos.RELIABLE)
-        self.create_subscription(m.JointTrajectory, GRIPPER_TOPIC, self.guarded(self.on_gripper, GRIPPER_TOPIC),
-                                 qos.RELIABLE)
+        self.subscribe("arm_trajectory", self.on_arm)
+        self.subscribe("gripper_trajectory", self.on_gripper)
         # One volatile reader: it matches volatile and latched writers alike, and a second reader
         # (transient local) would run a latched request twice.
-        self.create_subscription(m.String, RESET_TOPIC, self.guarded(self.on_reset, RESET_TOPIC), qos.RELIABLE)
+        self.subscribe("reset", self.on_reset)
         rate = self.config.physics.rate_hz
         self.js_every = max(1, int(round(rate / p.joint_state_hz)))
         self.cam_every = max(self.js_every, int(round(rate / p.camera_hz)) // self.js_every * self.js_every)
         period = self.js_every / rate / p.real_time_factor if p.real_time_factor > 0 else 1e-3
         self.create_timer(period, self.guarded(self.on_tick, "tick"))
         self.get_logger().info(f"ready: {p.robot} in {p.task!r}, cameras {list(self.config.rig.cameras)}")
+
+    # ---------------------------------------------------------------- endpoints
+    def _endpoint(self, key: str, direction: str) -> Endpoint:
+        e = ENDPOINTS.get(key)
+        if e is None or e.direction != direction:
+            raise ValueError(f"sim_bridge: no {direction} endpoint {key!r} in activevla_ros.nodes.graph.SIM_BRIDGE")
+        return e
+
+    def publisher(self, key: str, **fields):
+        """The publisher of ``SIM_BRIDGE[key]`` (``{camera}`` filled in from ``fields``)."""
+        e = self._endpoint(key, "pub")
+        return self.create_publisher(get_message(e.msg_type), e.topic.format(**fields), e.qos[0])
+
+    def subscribe(self, key: str, callback) -> None:
+        """A guarded subscription of ``SIM_BRIDGE[key]``: bad input is a drop, the node keeps running."""
+        e = self._endpoint(key, "sub")
+        self.create_subscription(get_message(e.msg_type), e.topic, self.guarded(callback, e.topic), e.qos[0])
 
     # ---------------------------------------------------------------- world
     def stamp_ns(self) -> int:

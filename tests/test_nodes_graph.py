@@ -41,7 +41,10 @@ class Graph:
         self.domain = domain
         ck = make_checkpoint(tmp / "ck", seed=0)
         self.args = ["--params-file", str(CONFIG_DIR / "activevla.yaml"), "-p", f"policy.checkpoint:={ck}",
-                     "-p", "sensor_reliability:=reliable", "-p", "step_timeout_s:=8.0"]
+                     "-p", "sensor_reliability:=reliable", "-p", "step_timeout_s:=8.0",
+                     # a motion the held arm cannot finish (the preemption test) stays busy this long
+                     # past its planned end: far beyond the milliseconds a preemption takes
+                     "-p", "settle_timeout_s:=10.0"]
         self.procs = {n: NodeProcess(f"activevla_ros.nodes.{n}", domain, self.args) for n in NODE_NAMES}
         self.rt = create_runtime([], domain_id=domain)
         t = self.tester = Node("graph_tester", self.rt)
@@ -153,25 +156,53 @@ def test_steps_carry_their_cloud_stamp_through_every_stage(graph):
     assert s2 > end_1  # the second step waited for a cloud newer than the first motion
 
 
-# Timing-sensitive on a loaded 2-core machine (about 1 run in 5 misses the preemption window): in the
-# slow selection (`make test-all`) so that CI's fast run stays deterministic; see the issue notes.
-@pytest.mark.slow
+def _trajectory_of(g, stamp):
+    """(positions (T, 7)) of the arm trajectory the fake arm received for step ``stamp``, or None."""
+    for msg in reversed(g.arm.received):
+        if msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec == stamp:
+            return from_joint_trajectory(msg)[2]
+    return None
+
+
 def test_a_new_instruction_preempts_the_moving_step(graph):
+    """A different instruction while the controller moves a step: the step is announced cancelled,
+    halted ("start now" trajectory) and reported preempted, and the next step runs the new text.
+
+    The moment is made certain rather than caught: in this graph every step after the first is a
+    zero-length motion (a static scene, so the same target, and the arm is already there), busy for
+    one controller tick only. So the arm is held at its home pose, away from every goal: the next
+    motion starts there and cannot arrive, and the controller stays busy with it until something
+    halts it (or settle_timeout_s after its planned end). The instruction goes out on a publisher
+    the localizer has already matched, so it arrives at once."""
     g = graph
-    assert g.drive(lambda: g.states()[-1][0].state == "busy", 30), g.logs()  # (needs the module's first test)
-    busy = g.states()[-1][0].step
-    # The arm stops short of the goal, so the motion is still running when the new instruction
-    # arrives however loaded the machine is (a short motion could otherwise finish first).
-    g.arm.hold = True
+    if g.say_proc is None:  # run on its own: the module's first test has not set the first task
+        g.say(FIRST)
+    instruction = g.tester.create_publisher(m.String, "/activevla/instruction", qos.LATCHED)
+    assert g.drive(lambda: instruction.get_subscription_count() >= 2, 30), g.logs()  # the localizer's two
+    held = np.array(g.model.home_q, dtype=float)
+    g.arm.hold_at(held)
+
+    def moving_from_held():
+        """The step the controller reports busy with, if it planned the motion from the held pose to
+        a goal 0.1 rad or more away (goal_tolerance_rad is 0.02): a motion that cannot end by arriving."""
+        states = g.states()
+        state = states[-1][0] if states else None
+        q = _trajectory_of(g, state.step) if state is not None and state.state == "busy" else None
+        if q is None or not np.allclose(q[0], held, atol=1e-6) or np.abs(q[-1] - held).max() < 0.1:
+            return 0
+        return state.step
+
+    assert g.drive(moving_from_held, 40), g.logs()
+    busy = moving_from_held()
     n_traj = len(g.arm.received)
-    # from this process, at once (a new `activevla say` takes longer to start than the motion lasts)
-    g.tester.create_publisher(m.String, "/activevla/instruction", qos.LATCHED).publish(m.String(data=SECOND))
-    assert g.drive(lambda: (busy, "preempted") in g.finished(), 20), g.logs()
-    g.arm.hold = False
+    instruction.publish(m.String(data=SECOND))
+    assert g.drive(lambda: (busy, "preempted") in g.finished(), 20), f"{g.finished()}\n{g.logs()}"
     cancelled = [a for a in g.announcements() if a.state == "cancelled"]
     assert [a.stamp for a in cancelled] == [busy]
-    halt = g.arm.received[n_traj]  # the next trajectory is the halt, "start now"
+    halt = g.arm.received[n_traj]  # the next trajectory is the halt, "start now", from where the arm is
     assert (halt.header.stamp.sec, halt.header.stamp.nanosec) == (0, 0)
+    assert np.allclose(from_joint_trajectory(halt)[2][0], held, atol=1e-6)
+    g.arm.hold = False
     assert g.drive(lambda: any(s > busy and r == "done" for s, r in g.finished()), 40), g.logs()
     after = [a for a in g.announcements() if a.state == "started" and a.stamp > busy]
     assert after and after[0].instruction == SECOND

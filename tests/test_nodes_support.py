@@ -183,6 +183,13 @@ class FakeArm:
         self.pub = node.create_publisher(m.JointState, "/joint_states", qos.RELIABLE)
         node.create_subscription(m.JointTrajectory, topic, self._on_trajectory, qos.RELIABLE)
 
+    def hold_at(self, q) -> None:
+        """Stand still at ``q`` (rad) until ``hold`` is cleared: a robot held back (or pushed) away from
+        where it was, so a motion planned from here cannot arrive anywhere else."""
+        self.q = np.array(q, dtype=float)
+        self.qd = np.zeros_like(self.q)
+        self.hold = True
+
     def _on_trajectory(self, msg):
         from activevla_ros.conversions import from_joint_trajectory
 
