@@ -26,9 +26,11 @@ from sim_bridge.closed_loop import STAGES, ClosedLoop, ClosedLoopConfig, GraphEr
 
 SHIPPED = REPO / "checkpoints" / "activevla-sim"
 SEED = 10_000  # the first evaluation scene (activevla_core.evaluate.eval_seeds)
-# An evaluation scene the shipped checkpoint (5000 steps, 64 px) solves over the graph: the button is
-# pressed on the second step, every run seen so far (seeds 10 000 to 10 002 fail on that checkpoint).
-PRESS_SEED = 10_003
+# The shipped checkpoint's surest task: docs/results/main has it picking the banana in all 30 scenes,
+# with fixed and with active views, in 3 actions (4 in a few). Over the graph the clouds come from the
+# live camera streams (other noise draws than in-process), so a task it solves only some of the time
+# (the button: 63 %) would make this test a coin toss.
+SOLVED_TASK, SOLVED_SEED = "pick_banana_among_fruit", 10_000
 
 
 @pytest.fixture(scope="module")
@@ -97,8 +99,8 @@ def test_sim_bridge_drops_a_trajectory_planned_before_its_reset(loop):
 
 @pytest.mark.skipif(not (SHIPPED / "model.safetensors").is_file(),
                     reason=f"the shipped checkpoint {SHIPPED} is not there yet (the lead trains it)")
-def test_the_shipped_checkpoint_presses_the_button(loop):
-    r = loop.run_episode("press_button", PRESS_SEED, max_steps=6)
+def test_the_shipped_checkpoint_picks_the_banana(loop):
+    r = loop.run_episode(SOLVED_TASK, SOLVED_SEED, max_steps=6)
     assert r.success, (r.reason, [(s.result, s.reason, s.target) for s in r.steps])
     assert loop.monitor.success[-1] and 1 <= len(r.steps) <= 6
 
