@@ -136,6 +136,16 @@ def half_turn(q) -> np.ndarray:
     return out.reshape(q.shape)
 
 
+def equivalent_bins(q, num_bins: int = NUM_BINS, symmetry: str = "none") -> list[np.ndarray]:
+    """Euler bins of ``q`` and, with ``symmetry="half_turn"``, of its half turn: the labels that are
+    all the same grasp."""
+    _check_symmetry(symmetry)
+    bins = [quaternion_to_bins(q, num_bins)]
+    if symmetry == "half_turn":
+        bins.append(quaternion_to_bins(half_turn(q), num_bins))
+    return bins
+
+
 def rotation_angle_deg(a, b, symmetry: str = "none") -> np.ndarray:
     """Geodesic angle (...,) in degrees between quaternions ``a`` and ``b`` (..., 4); with
     ``symmetry="half_turn"`` the smaller of the angles to ``b`` and to ``half_turn(b)``."""

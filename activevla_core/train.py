@@ -42,7 +42,7 @@ from .evaluate import Variant
 from .model import ActiveVLAModel, LossWeights, ModelConfig, action_losses, heatmap_loss, total_loss
 from .model.checkpoint import read_config
 from .policy import ActiveVLAPolicy, PolicyConfig, read_policy_config, write_policy_config
-from .rotation import half_turn, quaternion_to_bins, rotation_angle_deg
+from .rotation import equivalent_bins, quaternion_to_bins, rotation_angle_deg
 from .validate import positive_float, positive_int
 
 STATE_FILE = "train_state.json"
@@ -181,10 +181,7 @@ def validate(model: ActiveVLAModel, policy_config: PolicyConfig, samples, limit:
             q = np.asarray(s.quaternion, float)
             got = quaternion_to_bins(action.quaternion, bins)
             # With a symmetric gripper either equivalent label is right: score against the nearer.
-            wants = [quaternion_to_bins(q, bins)]
-            if sym == "half_turn":
-                wants.append(quaternion_to_bins(half_turn(q), bins))
-            match = max((w == got).mean() for w in wants)
+            match = max((w == got).mean() for w in equivalent_bins(q, bins, sym))
             rot_all.append(bool(match == 1.0))
             rot_bins.append(float(match))
             rot_deg.append(float(rotation_angle_deg(action.quaternion, q, sym)))
@@ -267,6 +264,12 @@ def load_state(out: Path, model_config: ModelConfig | None, policy_config: Polic
     return model, stored_policy, state, opt
 
 
+def _check_policy_fits(policy_config: PolicyConfig, model_config: ModelConfig, what: str) -> None:
+    if tuple(map(tuple, policy_config.bounds)) != model_config.workspace_bounds \
+            or policy_config.image_size != model_config.image_size:
+        raise ValueError(f"{what} disagree on the workspace bounds or the image size")
+
+
 def _init_from(init: Path, model_config: ModelConfig | None, policy_config: PolicyConfig | None,
                device: str) -> tuple[ActiveVLAModel, PolicyConfig, dict]:
     """Model and perception settings of the checkpoint ``init`` to fine-tune; ValueError on mismatch."""
@@ -278,10 +281,7 @@ def _init_from(init: Path, model_config: ModelConfig | None, policy_config: Poli
                          + "; ".join(_config_diff(stored, model_config)) + "); fine-tune without model options")
     model = ActiveVLAModel.from_pretrained(init, device)  # strict, digests checked
     policy_config = policy_config or read_policy_config(init, stored)
-    if tuple(map(tuple, policy_config.bounds)) != stored.workspace_bounds \
-            or policy_config.image_size != stored.image_size:
-        raise ValueError(f"--init {init}: the policy settings disagree with its model on the workspace bounds "
-                         "or the image size")
+    _check_policy_fits(policy_config, stored, f"--init {init}: the policy settings and its model")
     try:
         step = json.loads((init / "metrics.json").read_text()).get("step")
     except (OSError, json.JSONDecodeError):
@@ -347,9 +347,7 @@ def _train(data, out: Path, config: TrainConfig, model_config, policy_config, da
     if out.is_dir() and any(out.iterdir()) and not resuming:
         raise ValueError(f"--out: {out} is not empty and holds no training state; choose a new folder")
     if policy_config is not None and model_config is not None:
-        if tuple(map(tuple, policy_config.bounds)) != model_config.workspace_bounds \
-                or policy_config.image_size != model_config.image_size:
-            raise ValueError("policy and model disagree on the workspace bounds or the image size")
+        _check_policy_fits(policy_config, model_config, "policy and model")
     torch.manual_seed(config.seed)
     if resuming:
         model, policy_config, state, opt_tensors = load_state(out, model_config, policy_config, config.device)
@@ -357,7 +355,7 @@ def _train(data, out: Path, config: TrainConfig, model_config, policy_config, da
         log(f"resuming {out} at step {start}" + (f" (--init {init} is used only by a new run)" if init else ""))
     elif init is not None:
         model, policy_config, init_info = _init_from(Path(init), model_config, policy_config, config.device)
-        state, opt_tensors, start = {}, None, 0
+        state, opt_tensors, start = {"init": init_info}, None, 0
         log(f"starting from {init} (step {init_info['step']}) for a new run of {config.steps} steps")
     else:
         policy_config = policy_config or PolicyConfig(
@@ -376,8 +374,6 @@ def _train(data, out: Path, config: TrainConfig, model_config, policy_config, da
     train_set, val_set = EpisodeSet(train_eps), EpisodeSet(val_eps)
     log(f"{len(train_set)} training samples from {len(train_eps)} episodes, {len(val_set)} validation "
         f"samples from {len(val_eps)} episodes; tasks {train_set.tasks}")
-    if init is not None and not resuming:
-        state["init"] = init_info
     extra = {"train_config": config.to_dict(), "data_config": data_config.to_dict(),
              **({"init": state["init"]} if state.get("init") else {}),
              "data": {"tasks": train_set.tasks, "train_episodes": train_set.describe(),

@@ -27,7 +27,7 @@ from ..cameras import workspace_cameras
 from ..model import ViewFrame
 from ..policy import PolicyConfig, fine_cameras, plan_views, render_views, view_frame
 from ..render import render
-from ..rotation import half_turn, quaternion_to_bins
+from ..rotation import equivalent_bins
 from .episode import Sample
 
 NOISE_TRIES = 4
@@ -122,9 +122,8 @@ def sample_views(sample: Sample, config: PolicyConfig, rng: np.random.Generator,
     fine = render_views(sample.cloud, cams, config)
     frame = view_frame(cams, p_noisy, config)
     fine_uv, visible = project_target(cams, sample.position)
-    q = np.asarray(sample.quaternion, float)
-    bins = quaternion_to_bins(q, rotation_bins)
-    alt = quaternion_to_bins(half_turn(q), rotation_bins) if config.gripper_symmetry == "half_turn" else bins
+    bins, *alt = equivalent_bins(np.asarray(sample.quaternion, float), rotation_bins, config.gripper_symmetry)
+    alt = alt[0] if alt else bins
     return SampleViews(coarse_views=coarse, coarse_uv=torch.as_tensor(coarse_uv, dtype=torch.float32),
                        fine_views=fine, fine_uv=torch.as_tensor(fine_uv, dtype=torch.float32),
                        fine_visible=torch.as_tensor(visible), fine_center=frame.center[0],
