@@ -83,6 +83,7 @@ def _eval(args: argparse.Namespace) -> int:
         variants = make_variants(parse_list("--views", args.views or stored.views),
                                  parse_list("--zoom", args.zoom or str(stored.zoom), float),
                                  parse_list("--num-views", args.num_views or str(stored.num_views), int))
+    overrides = {"translation_from": args.translation_from} if args.translation_from else None
     if args.threads is not None:
         import torch
 
@@ -91,7 +92,8 @@ def _eval(args: argparse.Namespace) -> int:
     results = backend.evaluate_checkpoint(args.checkpoint, parse_list("--tasks", args.tasks), robot=args.robot,
                                           episodes=args.episodes, seeds=args.seeds, variants=variants,
                                           max_steps=args.max_steps, out=args.out, device=args.device,
-                                          progress=not args.no_progress, size=args.size)
+                                          progress=not args.no_progress, size=args.size,
+                                          policy_overrides=overrides)
     from .evaluate import markdown_table
 
     print(markdown_table(results))
@@ -157,6 +159,8 @@ def register(subparsers) -> None:
     p.add_argument("--views", default=None, help="comma list of fixed,active (default: the checkpoint's)")
     p.add_argument("--zoom", default=None, help="comma list, e.g. 1,2,4,8 (default: the checkpoint's)")
     p.add_argument("--num-views", default=None, help="comma list of K, e.g. 1,2,3,4 (default: the checkpoint's)")
+    p.add_argument("--translation-from", choices=["fine", "coarse+fine"], default=None,
+                   help="heatmaps back-projected for the translation (default: the checkpoint's)")
     p.add_argument("--max-steps", type=int, default=25, help="actions per episode before it counts as failed")
     p.add_argument("--size", type=size_arg, default=None, metavar="WxH", help="camera resolution (default: training's)")
     p.add_argument("--out", default="eval_out", help="folder for results.json, results.md and charts")

@@ -22,6 +22,13 @@ selected look-at views. ``zoom`` narrows the fine views (1 = off). Which views t
 with ``zoom_views="best"`` (the paper's A-3Z) only the best selected view is zoomed and the other
 K-1 keep their field of view for context; ``"all"`` zooms every fine view. For fixed views the
 zoom divides the orthographic extent of all three.
+
+Translation (``translation_from``): ``"fine"`` (default) back-projects the K fine heatmaps alone,
+RVT-2's and the paper's rule; ``"coarse+fine"`` back-projects the three coarse heatmaps together
+with the K fine ones, every view weighted alike, within ``fine_search_half`` of p_f: each view is
+one more vote on the same 3D point. On the shipped CPU-sized checkpoint the joint vote cut the
+median keyframe error on the held-out demonstrations from 18.6 to 12.3 mm, but closed-loop success
+did not change beyond noise (``checkpoints/activevla-sim/MODEL_CARD.md``), so it is an option.
 """
 
 from __future__ import annotations
@@ -50,6 +57,7 @@ from .viewpoints import ViewSelection, ViewSelectionConfig, select_views
 from .zoom import covered_width, zoom
 
 ViewMode = Literal["fixed", "active"]
+TRANSLATION_SOURCES = ("fine", "coarse+fine")
 
 
 @dataclass(frozen=True)
@@ -66,6 +74,7 @@ class PolicyConfig:
     coarse_resolution: float = 0.002  # back-projection grid of the coarse stage
     fine_resolution: float = 0.001  # back-projection grid of the fine stage
     fine_search_half: float = 0.08  # the fine translation is searched within this of p_f
+    translation_from: str = "fine"  # heatmaps back-projected for the translation (module doc)
     voxel_size: float | None = 0.004  # fusion of RGB-D frames (None: no downsampling)
     fine_point_radius: float = 0.003  # world-space splat radius of the fine renders (no holes)
     # A parallel-jaw gripper is the same after a half turn about its approach axis: "half_turn"
@@ -89,6 +98,8 @@ class PolicyConfig:
             positive_float(name, getattr(self, name))
         if self.voxel_size is not None:
             positive_float("voxel_size", self.voxel_size)
+        if self.translation_from not in TRANSLATION_SOURCES:
+            raise ValueError(f"translation_from: expected one of {TRANSLATION_SOURCES}, got {self.translation_from!r}")
         if self.gripper_symmetry not in GRIPPER_SYMMETRIES:
             raise ValueError(f"gripper_symmetry: expected one of {GRIPPER_SYMMETRIES}, got {self.gripper_symmetry!r}")
         home = as_array("home_quaternion", self.home_quaternion, shape=(4,))
@@ -225,16 +236,30 @@ def render_views(cloud: PointCloud, cameras: Sequence[Camera], config: PolicyCon
 
 
 def infer_action(model: ActiveVLAModel, views: torch.Tensor, cameras: Sequence[Camera], critical_point,
-                 instruction, config: PolicyConfig) -> tuple[Action, FineResult, dict[str, np.ndarray]]:
-    """Fine heatmaps -> translation (back-projection near p_f); rotation, gripper, collision flag."""
+                 instruction, config: PolicyConfig, coarse_heatmaps=None
+                 ) -> tuple[Action, FineResult, dict[str, np.ndarray]]:
+    """Fine heatmaps -> translation (back-projection near p_f); rotation, gripper, collision flag.
+
+    ``coarse_heatmaps`` (3, H, W), the coarse stage's probabilities of the three workspace views, are
+    needed when ``config.translation_from`` is ``"coarse+fine"`` and ignored otherwise.
+    """
     p = as_array("critical point", critical_point, shape=(3,))
+    if config.translation_from == "coarse+fine":
+        if coarse_heatmaps is None:
+            raise ValueError("translation_from 'coarse+fine' needs the coarse heatmaps of the step")
+        coarse_heatmaps = as_array("coarse heatmaps", coarse_heatmaps,
+                                   shape=(3, config.image_size, config.image_size))
     frame = view_frame(cameras, p, config)
     with torch.no_grad():
         out = model.fine(views[None], instruction, frame)
     probs = _probabilities(out.heatmap_logits)
+    votes, vote_cams = probs, list(cameras)
+    if config.translation_from == "coarse+fine":
+        votes = np.concatenate([coarse_heatmaps, probs])
+        vote_cams = workspace_cameras(config.bounds_array, config.image_size) + vote_cams
     lo = np.maximum(p - config.fine_search_half, config.bounds_array[0])
     hi = np.minimum(p + config.fine_search_half, config.bounds_array[1])
-    position, score = backproject(probs, list(cameras), np.stack([lo, hi]), config.fine_resolution)
+    position, score = backproject(votes, vote_cams, np.stack([lo, hi]), config.fine_resolution)
     a = out.actions
     quaternion = logits_to_quaternion(a.rot_logits[0].cpu().numpy(), model.config.rotation_bins)
     quaternion = nearest_equivalent(quaternion, config.home_quaternion, config.gripper_symmetry)
@@ -296,7 +321,8 @@ class ActiveVLAPolicy:
         views = render_views(cloud, cams, self.config)
         lap("fine render")
         trace.action, trace.fine, trace.probabilities = infer_action(
-            self.model, views, cams, trace.coarse.critical_point, instruction, self.config)
+            self.model, views, cams, trace.coarse.critical_point, instruction, self.config,
+            coarse_heatmaps=trace.coarse.heatmaps)
         lap("action")
         trace.timings["total"] = sum(trace.timings.values())
         return trace.action, trace

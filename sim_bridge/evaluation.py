@@ -105,9 +105,10 @@ def evaluate_checkpoint(checkpoint: str | Path, tasks: Sequence[str], robot: str
                         seeds: int = 3, variants: Sequence[Variant] | None = None, max_steps: int = 25,
                         sim_config: SimConfig | None = None, out: str | Path | None = None,
                         device: str = "cpu", progress: bool = True,
-                        size: tuple[int, int] | None = None) -> dict:
+                        size: tuple[int, int] | None = None, policy_overrides: dict | None = None) -> dict:
     """Run every (variant, task, seed group, episode); returns the aggregated results and, with
-    ``out``, writes ``results.json``, ``results.md`` and the charts there."""
+    ``out``, writes ``results.json``, ``results.md`` and the charts there. ``policy_overrides``
+    change the checkpoint's PolicyConfig for every variant (e.g. ``{"translation_from": "fine"}``)."""
     checkpoint = Path(checkpoint)
     tasks = list(tasks)
     if not tasks:
@@ -120,6 +121,8 @@ def evaluate_checkpoint(checkpoint: str | Path, tasks: Sequence[str], robot: str
     check_disjoint([s for _, _, s in scenes], training_seeds(checkpoint, robot))
     model = ActiveVLAModel.from_pretrained(checkpoint, device)
     base = read_policy_config(checkpoint, model.config)
+    if policy_overrides:
+        base = replace(base, **policy_overrides)
     variants = list(variants) if variants else [Variant(base.views, base.zoom, base.num_views)]
     config = sim_config or _sim_config(checkpoint, robot, size)
     from tqdm import tqdm
@@ -142,6 +145,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tasks: Sequence[str], robot: str
     if out is not None:
         write_results(results, out, {"checkpoint": str(checkpoint), "robot": robot, "episodes": episodes,
                                      "seeds": seeds, "max_steps": max_steps,
+                                     "translation_from": base.translation_from,
                                      "rig": {"width": config.rig.width, "height": config.rig.height,
                                              "cameras": list(config.rig.cameras)}})
     return results

@@ -104,7 +104,7 @@ def checkpoint(tmp_path_factory):
 def test_evaluate_checkpoint_writes_results(checkpoint, tmp_path):
     variants = [Variant("fixed", 1.0), Variant("active", 4.0, 2)]
     res = evaluate_checkpoint(checkpoint, ["press_button"], episodes=2, seeds=1, variants=variants, max_steps=2,
-                              out=tmp_path, progress=False)
+                              out=tmp_path, progress=False, policy_overrides={"translation_from": "fine"})
     assert [v["label"] for v in res["variants"]] == ["fixed zoom=1", "active K=2 zoom=4"]
     recs = res["records"]
     assert len(recs) == 4 and {r["sim_seed"] for r in recs} == {EVAL_SEED_BASE, EVAL_SEED_BASE + 1}
@@ -112,6 +112,7 @@ def test_evaluate_checkpoint_writes_results(checkpoint, tmp_path):
     assert all(len(r["step_s"]) == r["steps"] for r in recs)
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["meta"]["rig"]["width"] == 48 and saved["meta"]["max_steps"] == 2
+    assert saved["meta"]["translation_from"] == "fine"
     assert (tmp_path / "results.md").read_text().count("press_button") == 1
     assert (tmp_path / "success_by_task.png").stat().st_size > 1000
 

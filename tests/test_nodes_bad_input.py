@@ -97,8 +97,10 @@ def test_localizer_drops_bad_clouds_instructions_and_controller_states(checkpoin
 
 def test_downstream_stages_drop_bad_input_and_no_motion_follows(checkpoint, scene, request):
     s, cloud = scene
+    # translation_from coarse+fine: action_inference also takes (and checks) the coarse heatmaps
     rt = create_runtime(["t", "--ros-args", "-p", f"policy.checkpoint:={checkpoint}", "-p", "warmup:=false",
-                         "-p", "wait_s:=0.5", "-p", "tf_timeout_s:=0.1"], domain_id=domain_for(request.node.name))
+                         "-p", "wait_s:=0.5", "-p", "tf_timeout_s:=0.1", "-p", "policy.translation_from:=coarse+fine"],
+                        domain_id=domain_for(request.node.name))
     try:
         planner, renderer, inference, controller = (ViewpointPlanner(rt), ZoomRenderer(rt), ActionInference(rt),
                                                     ArmController(rt))
@@ -113,6 +115,7 @@ def test_downstream_stages_drop_bad_input_and_no_motion_follows(checkpoint, scen
         step = t.pub(m.DiagnosticArray, "/activevla/step", qos.LATCHED)
         img = t.pub(m.Image, "/activevla/fine/view0/image")
         info = t.pub(m.CameraInfo, "/activevla/fine/view0/camera_info")
+        heat = t.pub(m.Image, "/activevla/coarse/heatmaps")
         S = 1_000_000_000
         P.publish(cloud_to_pointcloud2(cloud, make_header("world", S)))
         rt.spin(0.2)
@@ -150,6 +153,10 @@ def test_downstream_stages_drop_bad_input_and_no_motion_follows(checkpoint, scen
         nan_view = view_to_image(view, make_header("x", S2))
         nan_view.data = np.full(7 * 32 * 32, np.nan, np.float32).view(np.uint8)
         t.expect("action_inference", "NaN or inf pixels", lambda: img.publish(nan_view))
+        t.expect("action_inference", "expected 32FC3 32x32", lambda: heat.publish(to_image(
+            np.zeros((32, 32, 3), np.uint8), "rgb8", make_header("", S2))))
+        t.expect("action_inference", "negative probabilities", lambda: heat.publish(to_image(
+            np.full((32, 32, 3), -1.0, np.float32), "32FC3", make_header("", S2))))
         cam = Camera.look_at((0.9, 0, 0.5), (0.5, 0, 0.1), width=32, height=32)
         t.expect("action_inference", "empty frame_id", lambda: info.publish(camera_info_from_camera(
             cam, make_header("", S2))))
@@ -167,6 +174,7 @@ def test_downstream_stages_drop_bad_input_and_no_motion_follows(checkpoint, scen
                                                                                     make_header("world", S2)))
             info.publish(camera_info_from_camera(cam, make_header(frame, S2)))
             img.publish(view_to_image(view, make_header(frame, S2)))
+            heat.publish(to_image(np.full((32, 32, 3), 1.0 / 1024, np.float32), "32FC3", make_header("", S2)))
 
         t.expect("action_inference", "no pose of", parts_without_tf)
         # a cancelled step's parts are stale
@@ -182,6 +190,7 @@ def test_downstream_stages_drop_bad_input_and_no_motion_follows(checkpoint, scen
         step.publish(step_message(S3, "started", "lift the lid"))
         P.publish(cloud_to_pointcloud2(cloud, make_header("world", S3)))
         CP.publish(to_point_stamped(s.target, make_header("world", S3)))
+        heat.publish(to_image(np.full((32, 32, 3), 1.0 / 1024, np.float32), "32FC3", make_header("", S3)))
         assert rt.spin_until(lambda: targets.stamps() == [S3], 15), [n.last_drop for n in
                                                                      (planner, renderer, inference)]
         assert views.stamps()[-1] == S3 and fine.stamps()[-1] == S3

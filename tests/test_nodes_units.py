@@ -81,6 +81,11 @@ def test_policy_params_override_the_checkpoint(tmp_path):
         PolicyParams(workspace_bounds=[0, 1]).config()
     with pytest.raises(ValueError, match="zoom"):
         PolicyParams(checkpoint=str(ck), zoom=0.5).config()
+    assert base.translation_from == "fine"
+    joint = PolicyParams(checkpoint=str(ck), translation_from="coarse+fine").config()
+    assert joint.translation_from == "coarse+fine"
+    with pytest.raises(ValueError, match="translation_from"):
+        PolicyParams(checkpoint=str(ck), translation_from="coarse").config()
 
 
 def test_step_and_controller_messages_round_trip_and_reject_garbage():

@@ -99,3 +99,41 @@ def test_bad_input_is_refused_with_a_reason(model, scene):
         PolicyConfig(zoom=0.5)
     with pytest.raises(ValueError, match="image_size"):
         ActiveVLAPolicy(model, PolicyConfig(image_size=96))
+
+
+def test_coarse_votes_join_the_fine_views_in_the_translation(model, scene):
+    """``translation_from="coarse+fine"`` back-projects the coarse heatmaps with the fine ones: three
+    coarse views peaked on one point q outvote K fine views (each pixel of a softmax over 64 x 64 holds
+    far less than 1), so the translation lands on q; "fine" ignores them."""
+    from activevla_core.cameras import workspace_cameras
+    from activevla_core.policy import infer_action, render_views
+
+    joint = PolicyConfig(image_size=64, translation_from="coarse+fine")
+    p = scene.target
+    cams = fine_cameras(plan_views(scene.cloud, p, joint)[0], joint)
+    views = render_views(scene.cloud, cams, joint)
+    q = p + np.array([0.031, -0.027, 0.018])  # inside the 8 cm search box around p, off the grid
+    coarse = np.zeros((3, 64, 64))
+    for i, cam in enumerate(workspace_cameras(joint.bounds_array, 64)):
+        uv, _ = cam.project(q[None])
+        u, v = uv[0]
+        u0, v0 = int(np.floor(u)), int(np.floor(v))
+        fu, fv = u - u0, v - v0  # bilinear splat: sampling it at q's projection gives exactly 1
+        coarse[i, v0, u0], coarse[i, v0, u0 + 1] = (1 - fu) * (1 - fv), fu * (1 - fv)
+        coarse[i, v0 + 1, u0], coarse[i, v0 + 1, u0 + 1] = (1 - fu) * fv, fu * fv
+    action, fine, _ = infer_action(model, views, cams, p, INSTRUCTION, joint, coarse_heatmaps=coarse)
+    # within half a coarse pixel (12.5 mm): the fine views' small probabilities tilt the vote a little
+    pixel = 0.8 / 64
+    assert np.abs(action.position - q).max() <= 0.5 * pixel
+    assert fine.heatmaps.shape == (3, 64, 64)  # the fine heatmaps alone are kept for pictures
+
+    only_fine = PolicyConfig(image_size=64, translation_from="fine")
+    a1, _, _ = infer_action(model, views, cams, p, INSTRUCTION, only_fine, coarse_heatmaps=coarse)
+    a2, _, _ = infer_action(model, views, cams, p, INSTRUCTION, only_fine)
+    assert np.array_equal(a1.position, a2.position) and np.abs(a1.position - q).max() > 2 * pixel
+    with pytest.raises(ValueError, match="needs the coarse heatmaps"):
+        infer_action(model, views, cams, p, INSTRUCTION, joint)
+    with pytest.raises(ValueError, match="coarse heatmaps"):
+        infer_action(model, views, cams, p, INSTRUCTION, joint, coarse_heatmaps=coarse[:2])
+    with pytest.raises(ValueError, match="translation_from"):
+        PolicyConfig(translation_from="coarse")

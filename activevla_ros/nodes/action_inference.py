@@ -1,8 +1,10 @@
 """action_inference: the fine stage (:func:`activevla_core.policy.infer_action`).
 
 A step is assembled by stamp from: its announcement on ``/activevla/step`` (the instruction it runs
-under), the critical point, the views PoseArray (how many fine views there are) and, per view, the
-32FC7 image, its CameraInfo and its pose on TF at the step's stamp. The action leaves as a
+under), the critical point, the views PoseArray (how many fine views there are), per view the 32FC7
+image, its CameraInfo and its pose on TF at the step's stamp, and, with ``policy.translation_from``
+``coarse+fine`` (default ``fine``), the coarse heatmaps (``/activevla/coarse/heatmaps``, 32FC3),
+which vote on the translation together with the fine views. The action leaves as a
 PoseStamped on ``/activevla/target_pose`` plus the gripper / collision flags on
 ``/activevla/action_flags`` (JointState), both with the step's stamp.
 
@@ -27,7 +29,7 @@ import torch
 
 from activevla_core.policy import infer_action
 from activevla_ros import interfaces as m
-from activevla_ros.conversions import image_to_view, make_header, point_from_msg
+from activevla_ros.conversions import from_image, image_to_view, make_header, point_from_msg
 from activevla_ros.runtime import TransformBuffer, TransformException, run_node
 from activevla_ros.visual import preview_image, target_markers
 
@@ -67,8 +69,8 @@ def target_pose(position, quaternion, header):
     return m.PoseStamped(header=header, pose=pose)
 
 
-def _required(parts: dict) -> list[str]:
-    names = ["step", "point", "views"]
+def _required(parts: dict, coarse: bool = False) -> list[str]:
+    names = ["step", "point", "views", *(["coarse"] if coarse else [])]
     n = parts.get("views", 0)
     return names + [f"image{i}" for i in range(n)] + [f"info{i}" for i in range(n)]
 
@@ -83,7 +85,8 @@ class ActionInference(GraphNode):
         if self.params.warmup:
             self.model.language("warm up", 1)  # loads the language encoder (seconds) now, not in step one
         self.tf = TransformBuffer(self)
-        self.steps = StepParts(_required, timeout_s=self.params.wait_s)
+        self.use_coarse = self.config.translation_from == "coarse+fine"
+        self.steps = StepParts(functools.partial(_required, coarse=self.use_coarse), timeout_s=self.params.wait_s)
         self.cancelled: set[int] = set()
         self.last_done = 0
         self.target_pub = self.publisher("target_pose")
@@ -94,6 +97,7 @@ class ActionInference(GraphNode):
         self.subscribe("step", self.on_step)
         self.subscribe("critical_point", self.on_point)
         self.subscribe("views", self.on_views)
+        self.subscribe("coarse_heatmaps", self.on_coarse)
         for i in range(max_views(self.config)):
             self.subscribe("fine_image", functools.partial(self.on_image, i), index=i)
             self.subscribe("fine_camera_info", functools.partial(self.on_info, i), index=i)
@@ -133,6 +137,20 @@ class ActionInference(GraphNode):
             raise ValueError(f"views of step {fmt_stamp(stamp)}: {n} poses, expected 1..{max_views(self.config)}")
         if self._accept(stamp, "views"):
             self._add(stamp, "views", n)
+
+    def on_coarse(self, msg) -> None:
+        if not self.use_coarse:
+            return  # translation from the fine views alone
+        stamp = stamp_of(msg)
+        size = self.config.image_size
+        if msg.encoding != "32FC3" or (msg.width, msg.height) != (size, size):
+            raise ValueError(f"coarse heatmaps: expected 32FC3 {size}x{size}, got {msg.encoding} "
+                             f"{msg.width}x{msg.height}")
+        heat = from_image(msg)  # raises when the data does not fill the image
+        if not np.isfinite(heat).all() or (heat < 0).any():
+            raise ValueError("coarse heatmaps: NaN, inf or negative probabilities")
+        if self._accept(stamp, "coarse heatmaps"):
+            self._add(stamp, "coarse", np.ascontiguousarray(heat.transpose(2, 0, 1)))
 
     def on_image(self, index: int, msg) -> None:
         stamp = stamp_of(msg)
@@ -181,7 +199,8 @@ class ActionInference(GraphNode):
                 raise ValueError(f"step {fmt_stamp(stamp)}: camera_info {i} is {cam.width}x{cam.height}")
             cameras.append(cam)
         views = torch.from_numpy(np.stack([parts[f"image{i}"] for i in range(n)]))
-        action, fine, extras = infer_action(self.model, views, cameras, parts["point"], parts["step"], self.config)
+        action, fine, extras = infer_action(self.model, views, cameras, parts["point"], parts["step"], self.config,
+                                              coarse_heatmaps=parts.get("coarse"))
         header = make_header(WORLD_FRAME, stamp)
         self.flags_pub.publish(action_flags_message(header, action.gripper_open, action.avoid_collision,
                                                     extras["gripper_open"][1], extras["avoid_collision"][1]))

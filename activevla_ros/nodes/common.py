@@ -54,6 +54,8 @@ class PolicyParams:
     workspace_bounds: list = param([], "override: [xmin, ymin, zmin, xmax, ymax, zmax] m in world "
                                        "([] = the checkpoint's)")
     voxel_size: float = param(-1.0, "override: fusion voxel m (0 = none, -1 = the checkpoint's)")
+    translation_from: str = param("", "override: 'coarse+fine' or 'fine', the heatmaps the translation is "
+                                      "back-projected from ('' = the checkpoint's)")
 
     def config(self, need_checkpoint: bool = False):
         """The PolicyConfig: the checkpoint's ``policy.json`` (or its model's defaults) + overrides."""
@@ -68,6 +70,8 @@ class PolicyParams:
             overrides["zoom"] = self.zoom
         if self.zoom_views:
             overrides["zoom_views"] = self.zoom_views
+        if self.translation_from:
+            overrides["translation_from"] = self.translation_from
         if self.workspace_bounds:
             if len(self.workspace_bounds) != 6:
                 raise ValueError(f"policy.workspace_bounds: expected 6 numbers, got {list(self.workspace_bounds)}")

@@ -148,6 +148,9 @@ ENDPOINTS: dict[str, tuple[Endpoint, ...]] = {
     "action_inference": (
         _STEP_SUB,
         _CRITICAL_SUB,
+        _sub("coarse_heatmaps", "/activevla/coarse/heatmaps", "sensor_msgs/msg/Image", STEP_DATA, "",
+             "once per step", "32FC3 coarse probabilities: with policy.translation_from coarse+fine they vote on "
+             "the translation with the fine views (ignored with fine, the default)"),
         _sub("views", "/activevla/views", "geometry_msgs/msg/PoseArray", STEP_DATA, WORLD_FRAME,
              "once per step", "how many fine views the step has"),
         _sub("fine_image", _FINE_IMAGE, "sensor_msgs/msg/Image", STEP_DATA, FINE_FRAME.replace("{index}", "<i>"),
@@ -272,7 +275,6 @@ EXTERNAL: dict[str, tuple[str, str]] = {  # topic -> (publishers, subscribers)
     "/clock": ("", "every node with use_sim_time"),
     INSTRUCTION_TOPIC: ("user: `activevla say` / `ros2 topic pub` / a bag", ""),
     "/activevla/stop": ("user: `ros2 topic pub --once /activevla/stop std_msgs/msg/Empty`", ""),
-    "/activevla/coarse/heatmaps": ("", "visualisation"),
     "/activevla/coarse/preview": ("", "rviz / foxglove (Image), closed-loop demo"),
     "/activevla/fine/preview": ("", "rviz / foxglove (Image), closed-loop demo"),
     "/activevla/view_markers": ("", "rviz / foxglove (MarkerArray), closed-loop demo"),
