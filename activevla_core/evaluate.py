@@ -287,7 +287,7 @@ def merge_results(paths: Sequence[str | Path], tasks: Sequence[str] | None = Non
     """One result from several evaluation runs (e.g. variants or tasks run in parallel processes):
     their episodes (only those of ``tasks`` when given) aggregated together, plus the merged
     ``meta``. Refuses the same (variant, task, seed group, episode) twice and runs of different
-    checkpoints or robots."""
+    checkpoints, robots or translation rules."""
     records, metas, seen = [], [], {}
     for p in paths:
         run, meta = read_records(p)
@@ -301,7 +301,7 @@ def merge_results(paths: Sequence[str | Path], tasks: Sequence[str] | None = Non
                                  f"both {seen[key]} and {p}")
             seen[key] = p
             records.append(r)
-    for key in ("checkpoint", "robot"):
+    for key in ("checkpoint", "robot", "translation_from"):
         values = {m.get(key) for m in metas if m.get(key) is not None}
         if len(values) > 1:
             raise ValueError(f"merge: the runs differ in {key}: {sorted(map(str, values))}")

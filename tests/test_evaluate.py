@@ -138,6 +138,10 @@ def test_merging_runs_equals_aggregating_their_episodes_together(tmp_path):
     write_results(aggregate(fixed), tmp_path / "c", {"checkpoint": "other"})
     with pytest.raises(ValueError, match="differ in checkpoint"):
         merge_results([tmp_path / "a", tmp_path / "c"])
+    write_results(aggregate(fixed), tmp_path / "d", {"checkpoint": "ck", "translation_from": "coarse+fine"})
+    write_results(aggregate(active), tmp_path / "e", {"checkpoint": "ck", "translation_from": "fine"})
+    with pytest.raises(ValueError, match="differ in translation_from"):
+        merge_results([tmp_path / "d", tmp_path / "e"])
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(ValueError, match="not a results.json"):
         merge_results([tmp_path / "bad.json"])
