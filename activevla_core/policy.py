@@ -244,7 +244,8 @@ def infer_action(model: ActiveVLAModel, views: torch.Tensor, cameras: Sequence[C
     needed when ``config.translation_from`` is ``"coarse+fine"`` and ignored otherwise.
     """
     p = as_array("critical point", critical_point, shape=(3,))
-    if config.translation_from == "coarse+fine":
+    joint = config.translation_from == "coarse+fine"
+    if joint:  # checked before the model runs
         if coarse_heatmaps is None:
             raise ValueError("translation_from 'coarse+fine' needs the coarse heatmaps of the step")
         coarse_heatmaps = as_array("coarse heatmaps", coarse_heatmaps,
@@ -254,7 +255,7 @@ def infer_action(model: ActiveVLAModel, views: torch.Tensor, cameras: Sequence[C
         out = model.fine(views[None], instruction, frame)
     probs = _probabilities(out.heatmap_logits)
     votes, vote_cams = probs, list(cameras)
-    if config.translation_from == "coarse+fine":
+    if joint:
         votes = np.concatenate([coarse_heatmaps, probs])
         vote_cams = workspace_cameras(config.bounds_array, config.image_size) + vote_cams
     lo = np.maximum(p - config.fine_search_half, config.bounds_array[0])

@@ -4,14 +4,17 @@ import numpy as np
 import pytest
 import torch
 
+from activevla_core.cameras import workspace_cameras
 from activevla_core.model import ActiveVLAModel, ModelConfig
 from activevla_core.pointcloud import PointCloud
 from activevla_core.policy import (
     ActiveVLAPolicy,
     PolicyConfig,
     fine_cameras,
+    infer_action,
     plan_views,
     read_policy_config,
+    render_views,
     write_policy_config,
 )
 from activevla_core.synthetic import table_scene
@@ -105,9 +108,6 @@ def test_coarse_votes_join_the_fine_views_in_the_translation(model, scene):
     """``translation_from="coarse+fine"`` back-projects the coarse heatmaps with the fine ones: three
     coarse views peaked on one point q outvote K fine views (each pixel of a softmax over 64 x 64 holds
     far less than 1), so the translation lands on q; "fine" ignores them."""
-    from activevla_core.cameras import workspace_cameras
-    from activevla_core.policy import infer_action, render_views
-
     joint = PolicyConfig(image_size=64, translation_from="coarse+fine")
     p = scene.target
     cams = fine_cameras(plan_views(scene.cloud, p, joint)[0], joint)
