@@ -214,3 +214,33 @@ def test_stop_halts_jerk_limited_and_cancel_preempts(request, panda):
         assert b.wait_state(lambda s: s.state == "idle" and s.result == "preempted" and s.step == stamp)
     finally:
         b.rt.shutdown()
+
+
+def test_a_gripper_change_ends_after_the_fingers_settle(request, panda):
+    """The arm at its goal is not the end of a closing step: the motion stays busy for
+    gripper_duration_s, then while the fingers still move, and ends once they have been still."""
+    b = Bench(request, panda, ["-p", "gripper_duration_s:=0.4"])
+    try:
+        b.publish_joints(panda.home_q)
+        stamp = b.node._now()
+        b.send_step(stamp, panda.forward_kinematics(panda.home_q + Q_TARGET_OFFSET), gripper_open=False)
+        assert b.rt.spin_until(lambda: b.trajectories.msgs and b.gripper.msgs, 10), b.node.last_drop
+        q_end = from_joint_trajectory(b.trajectories.msgs[0])[2][-1]
+        b.publish_joints(q_end)  # the arm arrives, the fingers are still open
+        arrived = b.node._now()
+        b.rt.spin(0.2)
+        assert b.state().state == "busy"  # within gripper_duration_s of the arrival
+        for width in np.linspace(0.04, 0.012, 8):  # the fingers close on a 24 mm object, past 0.4 s
+            b.publish_joints(q_end, fingers=width)
+        assert b.state().state == "busy"
+        moved = b.node.fingers_moved_ns
+        assert moved > arrived and b.node._now() - arrived > 0.4e9
+        for _ in range(30):  # the fingers rest on the object; the joint states keep coming
+            b.publish_joints(q_end, fingers=0.012)
+            if b.state().state == "idle":
+                break
+        assert b.wait_state(lambda s: s.state == "idle" and s.result == "done" and s.step == stamp, 1)
+        # done no earlier than the settle time after the last finger motion
+        assert b.state().motion_end >= moved + 0.25e9
+    finally:
+        b.rt.shutdown()

@@ -16,7 +16,10 @@ nothing is ever planned, nor a halt, from them.
 
 State on ``/activevla/controller/state`` (latched): ``busy`` from publishing until the joints
 reach the goal and stop (or ``settle_timeout_s`` after the planned end: result ``timeout``), then
-``idle`` with ``motion_end`` on the node clock. ``/activevla/stop`` (std_msgs/Empty), a step
+``idle`` with ``motion_end`` on the node clock. A step that opens or closes the gripper ends no earlier
+than ``gripper_duration_s`` after the arm arrived, and only once the finger joints (where
+``/joint_states`` has them) have been still for 0.25 s: the next step's cloud shows the grasp
+finished, and its motion never lifts a half-closed gripper. ``/activevla/stop`` (std_msgs/Empty), a step
 announced ``cancelled`` while it moves, or a newer started step issue a jerk-limited halt from the
 measured state (:meth:`KeyframeExecutor.stop`); halts carry stamp 0 ("start now").
 
@@ -65,6 +68,8 @@ from .messages import (
 INCOMPLETE = "incomplete step"  # the reason of a refusal for parts that never came
 QUATERNION_TOLERANCE = 1e-3  # |q| may differ from 1 by this (float32 round trips stay far below)
 MAX_READING_SPEED = 2.0  # joint-state velocities beyond this many times the datasheet limit are corrupt
+FINGER_STILL_SPEED = 5e-3  # m/s: the finger width changing slower than this counts as still
+FINGER_SETTLE_S = 0.25  # a gripper change ends once the fingers have been still this long
 
 
 @dataclass(frozen=True)
@@ -79,7 +84,8 @@ class ControllerParams:
     approach_distance: float = param(0.10, "m along the tool axis for collision-avoiding approaches")
     speed_scale: float = param(0.5, "fraction (0, 1] of the datasheet velocity / acceleration / jerk limits")
     trajectory_dt: float = param(0.02, "s between trajectory points")
-    gripper_duration_s: float = param(1.0, "s the fingers take to open / close after the arm arrives")
+    gripper_duration_s: float = param(1.0, "s the fingers take to open / close after the arm arrives; a "
+                                           "gripper change ends this long after arrival, once the fingers are still")
     goal_tolerance_rad: float = param(0.02, "joints within this of the goal (and still) end a motion")
     settle_timeout_s: float = param(3.0, "s after the planned end before a motion counts as timed out")
     joint_state_timeout_s: float = param(1.0, "joint states older than this (wall s) are not used")
@@ -114,6 +120,8 @@ class _Motion:
     final_q: np.ndarray
     deadline_ns: int  # node clock
     result: str  # what the motion reports when it ends: done / stopped / preempted
+    gripper_s: float = 0.0  # s the fingers move after the arm arrives (0: the plan keeps the gripper)
+    arrived_ns: int = 0  # node clock when the arm reached the goal and stopped (0: not yet)
 
 
 def concatenate(steps, joint_names: list[str]) -> JointTrajectory:
@@ -145,6 +153,7 @@ class ArmController(GraphNode):
             dt=p.trajectory_dt))
         self.joints: tuple[float, np.ndarray, np.ndarray | None, float | None] | None = None  # t, q, qd, width
         self.gripper_open = True  # the last commanded state, until joint states show the fingers
+        self.fingers_moved_ns = 0  # node clock of the last joint state whose finger width was changing
         self.motion: _Motion | None = None
         self.state = ControllerState(IDLE, 0, "", 0)
         self.handled = 0
@@ -212,7 +221,11 @@ class ArmController(GraphNode):
         fingers = self.model.gripper_joint_names
         if fingers and all(f in names for f in fingers):
             width = self.model.gripper_width(np.array([pos[names.index(f)] for f in fingers]))
-        self.joints = (time.monotonic(), q, qd, width)
+        now = time.monotonic()
+        if width is not None and self.joints is not None and self.joints[3] is not None and now > self.joints[0]:
+            if abs(width - self.joints[3]) > FINGER_STILL_SPEED * (now - self.joints[0]):
+                self.fingers_moved_ns = self._now()
+        self.joints = (now, q, qd, width)
 
     def on_step(self, msg) -> None:
         ann = parse_step(msg)
@@ -276,13 +289,24 @@ class ArmController(GraphNode):
             q, qd = fresh[1], fresh[2]
             still = qd is None or np.abs(qd).max() < 0.05
             if np.abs(q - m.final_q).max() < self.params.goal_tolerance_rad and still:
-                self._finish(m.result)
-                self.ok(f"motion {m.result}", step=fmt_stamp(m.step))
-                return
+                m.arrived_ns = m.arrived_ns or self._now()
+                if self._gripper_settled(m):
+                    self._finish(m.result)
+                    self.ok(f"motion {m.result}", step=fmt_stamp(m.step))
+                    return
         if self._now() > m.deadline_ns:
             self._finish("timeout", "the joints did not reach the goal in time")
             self.drop(f"step {fmt_stamp(m.step)}: joints did not reach the goal within "
                       f"{self.params.settle_timeout_s} s of the planned end", level="warn")
+
+    def _gripper_settled(self, m: _Motion) -> bool:
+        """A gripper change is over ``gripper_s`` after the arm arrived and once the fingers have been
+        still for ``FINGER_SETTLE_S`` (closed on an object or at their end): the next step's cloud
+        then shows the grasp, and its motion cannot pull away from a half-closed gripper."""
+        if not m.gripper_s:
+            return True
+        settle = int(FINGER_SETTLE_S * 1e9)
+        return self._now() >= max(m.arrived_ns + int(m.gripper_s * 1e9), self.fingers_moved_ns) + settle
 
     def _fresh_joints(self):
         if self.joints is None or time.monotonic() - self.joints[0] > self.params.joint_state_timeout_s:
@@ -336,13 +360,14 @@ class ArmController(GraphNode):
         grip = [s for s in plan.steps if not isinstance(s, TrajectoryStep)]
         if grip and self.gripper_pub is not None:
             self.gripper_pub.publish(self._gripper_trajectory(grip[-1].joint_positions, duration, header))
-            duration += p.gripper_duration_s
+        gripper_s = p.gripper_duration_s if grip else 0.0  # whoever moves the fingers, wait for them
         self.gripper_open = plan.gripper_open
-        self.motion = _Motion(stamp, plan.final_q, self._now() + int((duration + p.settle_timeout_s) * 1e9), "done")
+        self.motion = _Motion(stamp, plan.final_q,
+                              self._now() + int((duration + gripper_s + p.settle_timeout_s) * 1e9), "done", gripper_s)
         self._publish_state(ControllerState(BUSY, stamp, "", self.state.motion_end))
         # stage_ms: IK + Ruckig + checks + publishing, as the other step nodes report their stage
         self.ok("moving", step=fmt_stamp(stamp), stamp=fmt_stamp(stamp), segments=" ".join(plan.labels),
-                duration_s=f"{duration:.2f}", stage_ms=f"{1e3 * (time.perf_counter() - t0):.1f}")
+                duration_s=f"{duration + gripper_s:.2f}", stage_ms=f"{1e3 * (time.perf_counter() - t0):.1f}")
 
     def _gripper_trajectory(self, target, arm_duration: float, header):
         fingers = self.model.gripper_joint_names
