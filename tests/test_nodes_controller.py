@@ -229,7 +229,7 @@ def test_a_gripper_change_ends_after_the_fingers_settle(request, panda):
         b.publish_joints(q_end)  # the arm arrives, the fingers are still open
         arrived = b.node._now()
         b.rt.spin(0.2)
-        assert b.state().state == "busy"  # within gripper_duration_s of the arrival
+        assert (b.state().state, b.state().result) == ("busy", "arrived")  # the cue for a gripper action server
         for width in np.linspace(0.04, 0.012, 8):  # the fingers close on a 24 mm object, past 0.4 s
             b.publish_joints(q_end, fingers=width)
         assert b.state().state == "busy"

@@ -19,9 +19,12 @@ reach the goal and stop (or ``settle_timeout_s`` after the planned end: result `
 ``idle`` with ``motion_end`` on the node clock. A step that opens or closes the gripper ends no earlier
 than ``gripper_duration_s`` after the arm arrived, and only once the finger joints (where
 ``/joint_states`` has them) have been still for 0.25 s: the next step's cloud shows the grasp
-finished, and its motion never lifts a half-closed gripper. ``/activevla/stop`` (std_msgs/Empty), a step
-announced ``cancelled`` while it moves, or a newer started step issue a jerk-limited halt from the
-measured state (:meth:`KeyframeExecutor.stop`); halts carry stamp 0 ("start now").
+finished, and its motion never lifts a half-closed gripper. Meanwhile the state is ``busy`` with result
+``arrived``: the cue to send the gripper goal where an action server moves the fingers.
+
+``/activevla/stop`` (std_msgs/Empty), a step announced ``cancelled`` while it moves, or a newer
+started step issue a jerk-limited halt from the measured state (:meth:`KeyframeExecutor.stop`);
+halts carry stamp 0 ("start now").
 
 ``trajectory_stamp``: ``step`` stamps a step's trajectories with the step's cloud stamp (the
 protocol; the sim executes on receipt); ``zero`` sends stamp 0, as ros2_control's
@@ -289,7 +292,10 @@ class ArmController(GraphNode):
             q, qd = fresh[1], fresh[2]
             still = qd is None or np.abs(qd).max() < 0.05
             if np.abs(q - m.final_q).max() < self.params.goal_tolerance_rad and still:
-                m.arrived_ns = m.arrived_ns or self._now()
+                if not m.arrived_ns:
+                    m.arrived_ns = self._now()
+                    if m.gripper_s:  # the arm is there, the fingers are to move: a gripper action server's cue
+                        self._publish_state(ControllerState(BUSY, m.step, "arrived", self.state.motion_end))
                 if self._gripper_settled(m):
                     self._finish(m.result)
                     self.ok(f"motion {m.result}", step=fmt_stamp(m.step))

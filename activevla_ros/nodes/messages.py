@@ -8,8 +8,9 @@ Step protocol (all stamps of a step are the stamp of its point cloud):
 2. critical point -> views -> fine views -> target pose + flags, each with the step's stamp;
    every node joins its inputs by exact stamp.
 3. ``arm_controller`` plans and publishes one JointTrajectory, reports ``busy``, then ``idle``
-   (result ``done``) once the joints reach the goal; a refused motion reports ``idle`` with result
-   ``refused`` and publishes no trajectory.
+   (result ``done``) once the joints reach the goal (and, for a gripper change, the fingers have
+   settled; ``busy`` with result ``arrived`` says the arm is there and the fingers are to move); a
+   refused motion reports ``idle`` with result ``refused`` and publishes no trajectory.
 4. A different instruction preempts: the running step is announced ``cancelled``; nodes drop its
    messages, the controller halts it if it moves (result ``preempted``), and the next step starts
    on a newer cloud.
@@ -17,7 +18,8 @@ Step protocol (all stamps of a step are the stamp of its point cloud):
 Messages:
 
 - ``/activevla/controller/state`` (DiagnosticArray, latched): message ``idle`` / ``busy``,
-  values ``step`` (ns), ``result`` (done / refused / stopped / preempted / timeout / ''),
+  values ``step`` (ns), ``result`` (done / refused / stopped / preempted / timeout; while busy
+  '' or arrived),
   ``motion_end`` (ns, node clock, when the last motion finished) and ``reason``.
 - ``/activevla/action_flags`` (JointState): names ``gripper_open``, ``avoid_collision``; position
   1.0 (yes) / 0.0 (no); effort the probability the policy gave it.
