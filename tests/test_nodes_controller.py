@@ -244,3 +244,22 @@ def test_a_gripper_change_ends_after_the_fingers_settle(request, panda):
         assert b.state().motion_end >= moved + 0.25e9
     finally:
         b.rt.shutdown()
+
+
+def test_fingers_that_never_settle_time_out_and_say_so(request, panda):
+    b = Bench(request, panda, ["-p", "gripper_duration_s:=0.2", "-p", "settle_timeout_s:=0.3"])
+    try:
+        b.publish_joints(panda.home_q)
+        stamp = b.node._now()
+        b.send_step(stamp, panda.forward_kinematics(panda.home_q + Q_TARGET_OFFSET), gripper_open=False)
+        assert b.rt.spin_until(lambda: b.trajectories.msgs, 10), b.node.last_drop
+        q_end = from_joint_trajectory(b.trajectories.msgs[0])[2][-1]
+        for i in range(80):  # the arm is there; the fingers chatter 10 mm every reading
+            b.publish_joints(q_end, fingers=0.02 + 0.005 * (i % 2))
+            if b.state().state == "idle":
+                break
+        s = b.state()
+        assert (s.state, s.result, s.step) == ("idle", "timeout", stamp)
+        assert "fingers did not settle" in s.reason
+    finally:
+        b.rt.shutdown()

@@ -157,6 +157,7 @@ class ArmController(GraphNode):
         self.joints: tuple[float, np.ndarray, np.ndarray | None, float | None] | None = None  # t, q, qd, width
         self.gripper_open = True  # the last commanded state, until joint states show the fingers
         self.fingers_moved_ns = 0  # node clock of the last joint state whose finger width was changing
+        self.finger_speed = 0.0  # m/s, the finger width's rate of change between the last two readings
         self.motion: _Motion | None = None
         self.state = ControllerState(IDLE, 0, "", 0)
         self.handled = 0
@@ -226,7 +227,8 @@ class ArmController(GraphNode):
             width = self.model.gripper_width(np.array([pos[names.index(f)] for f in fingers]))
         now = time.monotonic()
         if width is not None and self.joints is not None and self.joints[3] is not None and now > self.joints[0]:
-            if abs(width - self.joints[3]) > FINGER_STILL_SPEED * (now - self.joints[0]):
+            self.finger_speed = abs(width - self.joints[3]) / (now - self.joints[0])
+            if self.finger_speed > FINGER_STILL_SPEED:
                 self.fingers_moved_ns = self._now()
         self.joints = (now, q, qd, width)
 
@@ -301,9 +303,13 @@ class ArmController(GraphNode):
                     self.ok(f"motion {m.result}", step=fmt_stamp(m.step))
                     return
         if self._now() > m.deadline_ns:
-            self._finish("timeout", "the joints did not reach the goal in time")
-            self.drop(f"step {fmt_stamp(m.step)}: joints did not reach the goal within "
-                      f"{self.params.settle_timeout_s} s of the planned end", level="warn")
+            if m.arrived_ns:  # the arm got there; the fingers kept moving (an object slipping, a jammed drive)
+                what = f"the fingers did not settle (width {1e3 * self.finger_speed:.1f} mm/s at the last reading)"
+            else:
+                what = "the joints did not reach the goal"
+            self._finish("timeout", f"{what} in time")
+            self.drop(f"step {fmt_stamp(m.step)}: {what} within {self.params.settle_timeout_s} s of the planned end",
+                      level="warn")
 
     def _gripper_settled(self, m: _Motion) -> bool:
         """A gripper change is over ``gripper_s`` after the arm arrived and once the fingers have been
