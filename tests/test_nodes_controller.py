@@ -2,6 +2,8 @@
 whose end pose pybullet's forward kinematics confirms, within the joint limits; busy -> idle;
 refusals, bad input, stop and preemption."""
 
+import time
+
 import numpy as np
 import pybullet as p
 import pytest
@@ -62,11 +64,14 @@ class Bench:
         assert self.rt.spin_until(lambda: self.target.get_subscription_count() and self.joints.get_subscription_count()
                                   and self.trajectories.sub.get_publisher_count(), 5)
 
-    def publish_joints(self, q, qd=None, fingers=0.04):
+    def joint_state(self, q, qd=None, fingers=0.04):
         names = [*self.model.arm_joint_names, *self.model.gripper_joint_names]
         pos = [*q, fingers, fingers]
         vel = [*(np.zeros(7) if qd is None else qd), 0.0, 0.0]
-        self.joints.publish(to_joint_state(names, pos, vel, header=make_header("", 1)))
+        return to_joint_state(names, pos, vel, header=make_header("", 1))
+
+    def publish_joints(self, q, qd=None, fingers=0.04):
+        self.joints.publish(self.joint_state(q, qd, fingers))
         self.rt.spin(0.1)
 
     def send_step(self, stamp, T, gripper_open=True, avoid=False, announce=True, frame="world"):
@@ -235,6 +240,11 @@ def test_a_gripper_change_ends_after_the_fingers_settle(request, panda):
         assert b.state().state == "busy"
         moved = b.node.fingers_moved_ns
         assert moved > arrived and b.node._now() - arrived > 0.4e9
+        moved = b.node.fingers_moved_ns
+        for i in range(40):  # a 1 kHz driver's encoder jitter (10 um) is no finger motion
+            b.node.on_joint_states(b.joint_state(q_end, fingers=0.012 + 1e-5 * (i % 2)))
+            time.sleep(0.001)
+        assert b.node.fingers_moved_ns == moved and b.node.finger_speed < 1e-3
         for _ in range(30):  # the fingers rest on the object; the joint states keep coming
             b.publish_joints(q_end, fingers=0.012)
             if b.state().state == "idle":

@@ -73,6 +73,7 @@ QUATERNION_TOLERANCE = 1e-3  # |q| may differ from 1 by this (float32 round trip
 MAX_READING_SPEED = 2.0  # joint-state velocities beyond this many times the datasheet limit are corrupt
 FINGER_STILL_SPEED = 5e-3  # m/s: the finger width changing slower than this counts as still
 FINGER_SETTLE_S = 0.25  # a gripper change ends once the fingers have been still this long
+FINGER_WINDOW_S = 0.04  # s between the finger readings whose difference gives the width's rate
 
 
 @dataclass(frozen=True)
@@ -157,7 +158,8 @@ class ArmController(GraphNode):
         self.joints: tuple[float, np.ndarray, np.ndarray | None, float | None] | None = None  # t, q, qd, width
         self.gripper_open = True  # the last commanded state, until joint states show the fingers
         self.fingers_moved_ns = 0  # node clock of the last joint state whose finger width was changing
-        self.finger_speed = 0.0  # m/s, the finger width's rate of change between the last two readings
+        self.finger_speed = 0.0  # m/s, the finger width's rate of change over the last window
+        self.finger_ref: tuple[float, float] | None = None  # (monotonic s, width m) the rate is measured from
         self.motion: _Motion | None = None
         self.state = ControllerState(IDLE, 0, "", 0)
         self.handled = 0
@@ -226,10 +228,14 @@ class ArmController(GraphNode):
         if fingers and all(f in names for f in fingers):
             width = self.model.gripper_width(np.array([pos[names.index(f)] for f in fingers]))
         now = time.monotonic()
-        if width is not None and self.joints is not None and self.joints[3] is not None and now > self.joints[0]:
-            self.finger_speed = abs(width - self.joints[3]) / (now - self.joints[0])
-            if self.finger_speed > FINGER_STILL_SPEED:
-                self.fingers_moved_ns = self._now()
+        if width is not None:  # the width's rate over >= FINGER_WINDOW_S, so encoder jitter at 1 kHz is no motion
+            t_ref, w_ref = self.finger_ref or (now, width)
+            if now - t_ref >= FINGER_WINDOW_S:
+                self.finger_speed = abs(width - w_ref) / (now - t_ref)
+                if self.finger_speed > FINGER_STILL_SPEED:
+                    self.fingers_moved_ns = self._now()
+                t_ref, w_ref = now, width
+            self.finger_ref = (t_ref, w_ref)
         self.joints = (now, q, qd, width)
 
     def on_step(self, msg) -> None:
