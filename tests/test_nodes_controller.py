@@ -240,7 +240,6 @@ def test_a_gripper_change_ends_after_the_fingers_settle(request, panda):
         assert b.state().state == "busy"
         moved = b.node.fingers_moved_ns
         assert moved > arrived and b.node._now() - arrived > 0.4e9
-        moved = b.node.fingers_moved_ns
         for i in range(40):  # a 1 kHz driver's encoder jitter (10 um) is no finger motion
             b.node.on_joint_states(b.joint_state(q_end, fingers=0.012 + 1e-5 * (i % 2)))
             time.sleep(0.001)
