@@ -115,6 +115,11 @@ class PolicyConfig:
     def bounds_array(self) -> np.ndarray:
         return np.asarray(self.bounds, dtype=np.float64)
 
+    @property
+    def coarse_votes(self) -> bool:
+        """Whether the coarse heatmaps vote on the translation (``translation_from="coarse+fine"``)."""
+        return self.translation_from == "coarse+fine"
+
 
 POLICY_FILE = "policy.json"
 
@@ -244,7 +249,7 @@ def infer_action(model: ActiveVLAModel, views: torch.Tensor, cameras: Sequence[C
     needed when ``config.translation_from`` is ``"coarse+fine"`` and ignored otherwise.
     """
     p = as_array("critical point", critical_point, shape=(3,))
-    joint = config.translation_from == "coarse+fine"
+    joint = config.coarse_votes
     if joint:  # checked before the model runs
         if coarse_heatmaps is None:
             raise ValueError("translation_from 'coarse+fine' needs the coarse heatmaps of the step")

@@ -85,7 +85,7 @@ class ActionInference(GraphNode):
         if self.params.warmup:
             self.model.language("warm up", 1)  # loads the language encoder (seconds) now, not in step one
         self.tf = TransformBuffer(self)
-        self.use_coarse = self.config.translation_from == "coarse+fine"
+        self.use_coarse = self.config.coarse_votes
         self.steps = StepParts(functools.partial(_required, coarse=self.use_coarse), timeout_s=self.params.wait_s)
         self.cancelled: set[int] = set()
         self.last_done = 0
